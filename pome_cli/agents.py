@@ -1,0 +1,134 @@
+"""Actor-critic networks: Nature CNN for frames, a small CNN for MinAtar grids, an MLP.
+
+Each agent maps float observations in their own units to ``(logits, value)`` with
+``forward``; ``get_value`` is the critic alone (the POME wrapper's ``value_fn``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from torch import nn
+
+__all__ = ["ActorCritic", "build_agent", "layer_init"]
+
+
+def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Module:
+    """Orthogonal weights with gain ``std`` and constant bias (ppo2's initialisation)."""
+    nn.init.orthogonal_(layer.weight, std)  # type: ignore[arg-type]
+    nn.init.constant_(layer.bias, bias_const)  # type: ignore[arg-type]
+    return layer
+
+
+class ActorCritic(nn.Module):
+    """A shared ``trunk``, then the policy ``actor`` and the value ``critic``.
+
+    The CNNs share their convolutional trunk and dense layer and have linear heads (the
+    A3C/PPO architecture the paper uses); the MLP for vector observations has an identity
+    trunk and separate actor and critic networks (as in CleanRL's ``ppo.py``).
+    """
+
+    def __init__(
+        self,
+        trunk: nn.Module,
+        actor: nn.Module,
+        critic: nn.Module,
+        *,
+        obs_scale: float = 1.0,
+        channels_last_input: bool = False,
+    ) -> None:
+        super().__init__()
+        self.trunk = trunk
+        self.actor = actor
+        self.critic = critic
+        self.obs_scale = obs_scale
+        self.channels_last_input = channels_last_input
+
+    def _features(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.float()
+        if self.obs_scale != 1.0:
+            x = x / self.obs_scale
+        if self.channels_last_input:
+            x = x.permute(0, 3, 1, 2)
+        return self.trunk(x)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Policy logits ``(B, A)`` and values ``(B,)``."""
+        h = self._features(obs)
+        return self.actor(h), self.critic(h).squeeze(-1)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        """``V(s)``, shape ``(B,)``."""
+        return self.critic(self._features(obs)).squeeze(-1)
+
+
+def _nature_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
+    channels, height, width = obs_shape
+    convs = nn.Sequential(
+        layer_init(nn.Conv2d(channels, 32, 8, stride=4)),
+        nn.ReLU(),
+        layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+        nn.ReLU(),
+        layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+        nn.ReLU(),
+        nn.Flatten(),
+    )
+    with torch.no_grad():
+        flat = convs(torch.zeros(1, channels, height, width)).shape[1]
+    trunk = nn.Sequential(convs, layer_init(nn.Linear(flat, 512)), nn.ReLU())
+    return ActorCritic(
+        trunk,
+        layer_init(nn.Linear(512, num_actions), std=0.01),
+        layer_init(nn.Linear(512, 1), std=1.0),
+        obs_scale=255.0,
+    )
+
+
+def _minatar_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
+    height, width, channels = obs_shape
+    trunk = nn.Sequential(
+        layer_init(nn.Conv2d(channels, 16, 3, stride=1)),
+        nn.ReLU(),
+        nn.Flatten(),
+        layer_init(nn.Linear(16 * (height - 2) * (width - 2), 128)),
+        nn.ReLU(),
+    )
+    return ActorCritic(
+        trunk,
+        layer_init(nn.Linear(128, num_actions), std=0.01),
+        layer_init(nn.Linear(128, 1), std=1.0),
+        channels_last_input=True,
+    )
+
+
+def _mlp(obs_dim: int, num_actions: int, hidden: int = 64) -> ActorCritic:
+    def body(out: int, std: float) -> nn.Sequential:
+        return nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden)),
+            nn.Tanh(),
+            layer_init(nn.Linear(hidden, hidden)),
+            nn.Tanh(),
+            layer_init(nn.Linear(hidden, out), std=std),
+        )
+
+    return ActorCritic(nn.Identity(), body(num_actions, 0.01), body(1, 1.0))
+
+
+def build_agent(observation_space: spaces.Space, action_space: spaces.Space) -> ActorCritic:
+    """The network for a pair of single-env spaces (Discrete actions only)."""
+    if not isinstance(action_space, spaces.Discrete):
+        raise ValueError(f"the learner supports Discrete action spaces, got {action_space}")
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"the learner supports Box observations, got {observation_space}")
+    shape = observation_space.shape
+    n = int(action_space.n)
+    if len(shape) == 3 and observation_space.dtype == np.uint8:
+        return _nature_cnn(shape, n)
+    if len(shape) == 3:
+        return _minatar_cnn(shape, n)
+    if len(shape) == 1:
+        return _mlp(shape[0], n)
+    raise ValueError(f"no network for observations of shape {shape}")

@@ -1,0 +1,203 @@
+"""The ``pome`` command line (Typer).
+
+Bad input never shows a traceback: :class:`~pome_cli.errors.UserError` and usage errors are
+printed as one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from pome_cli import __version__
+from pome_cli import config as config_mod
+from pome_cli.errors import UserError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    help="POME: PPO with model-based explorations (Pan et al., AAAI 2019).",
+)
+presets_app = typer.Typer(
+    add_completion=False,
+    invoke_without_command=True,
+    help="List the presets, or show one resolved.",
+)
+app.add_typer(presets_app, name="presets")
+
+
+@app.command()
+def version() -> None:
+    """Print the version."""
+    typer.echo(__version__)
+
+
+@app.command(context_settings={"allow_interspersed_args": True})
+def run(
+    overrides: list[str] = typer.Argument(
+        None, metavar="[KEY=VALUE]...", help="Config overrides, e.g. ppo.num_steps=64."
+    ),
+    preset: str = typer.Option(
+        config_mod.DEFAULT_PRESET, "--preset", help="Preset name (see 'pome presets')."
+    ),
+    env: str | None = typer.Option(None, "--env", help="Environment (see 'pome envs')."),
+    run_dir: Path | None = typer.Option(None, "--run-dir", help="Where the run is written."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed (default: the preset's)."),
+    total_timesteps: int | None = typer.Option(
+        None, "--total-timesteps", help="Agent steps over all envs."
+    ),
+    device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
+    track: bool = typer.Option(False, "--track", help="Log to Weights & Biases."),
+    resume: Path | None = typer.Option(
+        None, "--resume", help="Continue the run in this directory (its own config)."
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Resolve, build, print the config and a summary; train nothing."
+    ),
+) -> None:
+    """Train an agent: PPO, POME or model-based PPO, as the preset says."""
+    from pome_cli.training import resume_run, start_run
+
+    options: dict[str, Any] = {}
+    if env is not None:
+        options["env.id"] = env
+    if seed is not None:
+        options["seed"] = seed
+    if total_timesteps is not None:
+        options["ppo.total_timesteps"] = total_timesteps
+    if device is not None:
+        options["device"] = device
+    if track:
+        options["track"] = True
+    if resume is not None:
+        extra = [name for name, given in (
+            ("--env", env is not None), ("--seed", seed is not None),
+            ("--total-timesteps", total_timesteps is not None),
+            ("--run-dir", run_dir is not None), ("--dry-run", dry_run),
+            ("KEY=VALUE overrides", bool(overrides)),
+            ("--preset", preset != config_mod.DEFAULT_PRESET),
+        ) if given]
+        if extra:
+            raise UserError(
+                "--resume takes its config from the run directory; drop " + ", ".join(extra)
+            )
+        code = resume_run(resume, device=device, track=track)
+    else:
+        code = start_run(preset, list(overrides or []), options, run_dir=run_dir, dry_run=dry_run)
+    raise typer.Exit(code)
+
+
+@app.command(name="eval")
+def eval_command(
+    checkpoint: Path = typer.Argument(..., help="A checkpoint written by 'pome run'."),
+    episodes: int = typer.Option(10, "--episodes", help="Whole games to play."),
+    seed: int | None = typer.Option(None, "--seed", help="Env and sampling seed."),
+    deterministic: bool = typer.Option(
+        False, "--deterministic/--stochastic", help="Greedy actions, or sample the policy."
+    ),
+    video: Path | None = typer.Option(None, "--video", help="Write the first game as .mp4/.gif."),
+    json_path: Path | None = typer.Option(None, "--json", help="Write the results as JSON."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Play whole games with a checkpoint's policy; report raw game scores."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from pome_cli.checkpoint import atomic_write_text
+    from pome_cli.evaluate import evaluate_checkpoint, fmt, write_video
+    from pome_cli.learner import resolve_device
+
+    if video is not None and video.suffix.lower() not in (".mp4", ".gif"):
+        raise UserError(f"--video must end in .mp4 or .gif, got {video.name}")
+    frames: list | None = [] if video is not None else None
+    result = evaluate_checkpoint(
+        checkpoint,
+        episodes=episodes,
+        seed=seed,
+        deterministic=deterministic,
+        video_frames=frames,
+        device=str(resolve_device(device)),
+    )
+    d = result.as_dict()
+    table = Table(title=f"{result.env} @ {result.global_step:,} steps "
+                        f"({'deterministic' if deterministic else 'stochastic'} policy)")
+    for col in ("episodes", "mean ± std", "min", "max", "mean length"):
+        table.add_column(col, justify="right")
+    table.add_row(str(d["episodes"]), f"{fmt(d['mean'])} ± {fmt(d['std'])}", fmt(d["min"]),
+                  fmt(d["max"]), f"{d['mean_length']:,.1f}")
+    Console().print(table)
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps({"checkpoint": str(checkpoint), **d}, indent=2))
+    if video is not None and frames is not None:
+        write_video(video, frames)
+        typer.echo(f"video of the first game: {video} ({len(frames)} frames)")
+
+
+@presets_app.callback()
+def presets_list(ctx: typer.Context) -> None:
+    """List the presets with their descriptions."""
+    if ctx.invoked_subcommand is not None:
+        return
+    for name in config_mod.preset_names():
+        cfg = config_mod.resolve(name)
+        typer.echo(f"{name:<20} {cfg.description}")
+
+
+@presets_app.command("show")
+def presets_show(name: str = typer.Argument(..., help="Preset name.")) -> None:
+    """Print a preset resolved over the schema."""
+    cfg = config_mod.resolve(name)
+    typer.echo(config_mod.to_yaml(cfg), nl=False)
+    typer.echo(
+        f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
+        f"num_iterations={cfg.num_iterations}"
+    )
+
+
+@app.command()
+def envs() -> None:
+    """List the supported environments."""
+    from pome_cli.envs import MINATAR_GAMES, paper_games
+
+    games = paper_games()
+    typer.echo(f"Atari, the paper's {len(games)} games (ale-py AtariVectorEnv; ROM ids work too):")
+    for game in games:
+        typer.echo(f"  {game}")
+    typer.echo("MinAtar (pip install \"pome-rl[minatar]\"):")
+    for game in MINATAR_GAMES:
+        typer.echo(f"  MinAtar/{game}-v1")
+    typer.echo("Gymnasium, with Discrete actions and Box observations, e.g.:")
+    for name in ("CartPole-v1", "Acrobot-v1", "MountainCar-v0", "LunarLander-v3"):
+        typer.echo(f"  {name}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``pome`` console script."""
+    args = sys.argv[1:] if argv is None else argv
+    try:
+        code = app(args=args, prog_name="pome", standalone_mode=False)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        sys.exit(128 + signal.SIGINT)
+    except Exception as exc:
+        # Typer's usage errors (bad option values, missing arguments, unknown options).
+        if not (hasattr(exc, "format_message") and hasattr(exc, "exit_code")):
+            raise
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            print(exc.format_message(), file=sys.stderr)
+            sys.exit(0)
+        message = " ".join(exc.format_message().split())
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(exc.exit_code or 2)
+    sys.exit(code if isinstance(code, int) else 0)

@@ -1,0 +1,354 @@
+"""The typed configuration of ``pome run``: one schema, presets merged over it, overrides.
+
+Resolution order (later wins): the schema's defaults, ``presets/<name>.yaml``, the CLI's
+options (``--env``, ``--seed``, ...), then ``KEY=VALUE`` dotlist overrides. Derived sizes
+(``batch_size``, ``minibatch_size``, ``num_iterations``) are properties of :class:`Config`.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import itertools
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from functools import cache
+from importlib import resources
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from pome_cli.errors import UserError
+from pome_cli.suggest import did_you_mean
+
+DEFAULT_PRESET = "atari-nondecay"
+"""The preset of a bare ``pome run``."""
+
+
+@dataclass
+class EnvConfig:
+    """Which environment, and how it is vectorised and preprocessed."""
+
+    id: str = "Seaquest"
+    """Atari game (paper name ``Seaquest`` or ROM id ``seaquest``), MinAtar id, or Gymnasium id."""
+    num_envs: int = 8
+    """Parallel environments (ppo2's actors)."""
+    num_threads: int = 0
+    """Atari: emulator threads (0: one per CPU core, at most num_envs)."""
+    frame_skip: int = 4
+    """Atari: emulator frames per agent step (actions repeat, the last two frames max-pooled)."""
+    frame_stack: int = 4
+    """Atari: 84x84 grayscale frames stacked into one observation."""
+    noop_max: int = 30
+    """Atari: up to this many no-op actions at the start of each game."""
+    max_episode_frames: int = 108_000
+    """Atari: emulator frames per game before it is truncated (30 minutes of play)."""
+    repeat_action_probability: float = 0.0
+    """Atari: sticky-action probability (ppo2 and the paper: 0)."""
+    clip_rewards: bool = True
+    """Atari: learn from sign(reward); logged scores stay raw game points."""
+    life_loss_terminal: bool = True
+    """Atari: a lost life ends the bootstrapping chain (the game itself goes on)."""
+    max_episode_steps: int | None = None
+    """Gymnasium envs: override the env's time limit (agent steps)."""
+    vectorization: str = "sync"
+    """Gymnasium envs: 'sync' (one process) or 'async' (a process per env)."""
+
+
+@dataclass
+class PPOConfig:
+    """The PPO learner's hyperparameters."""
+
+    total_timesteps: int = 10_000_000
+    """Agent steps over all envs (the paper: 10M)."""
+    num_steps: int = 128
+    """Steps per env per rollout (the paper's horizon k)."""
+    update_epochs: int = 4
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per pass."""
+    gamma: float = 0.99
+    """Discount factor γ."""
+    gae_lambda: float = 0.95
+    """GAE λ."""
+    learning_rate: float = 2.5e-4
+    """Adam learning rate at the start."""
+    anneal_lr: bool = True
+    """Anneal the learning rate linearly to 0 over training."""
+    adam_eps: float = 1e-5
+    """Adam epsilon."""
+    clip_coef: float = 0.1
+    """Surrogate clipping ε."""
+    clip_vloss: bool = False
+    """Clip the value loss as ppo2 does (the paper's L_v is unclipped)."""
+    ent_coef: float = 0.01
+    """Entropy bonus coefficient."""
+    vf_coef: float = 1.0
+    """Value loss coefficient c_v."""
+    kl_coef: float = 0.0
+    """β of the KL penalty β·KL[π_old || π_θ] (eq. pome-obj); 0 disables it."""
+    max_grad_norm: float = 0.5
+    """Global gradient-norm clip."""
+    norm_adv: bool = True
+    """Normalise advantages per minibatch."""
+    target_kl: float | None = None
+    """Stop an update's epochs early when approx KL exceeds this."""
+
+
+@dataclass
+class PomeConfig:
+    """What the POME wrapper computes and how its dynamics model learns."""
+
+    target: str = "pome"
+    """Advantage target: 'pome', 'model_free' (plain PPO) or 'model_based' (Table 2)."""
+    alpha: float = 0.1
+    """Exploration coefficient α at the start."""
+    alpha_schedule: str = "constant"
+    """'constant' (non-decay) or 'linear' (anneal α to 0 over training, the decay variant)."""
+    model_lr: float | None = None
+    """Dynamics-model learning rate; null follows ppo.learning_rate and its annealing."""
+    model_epochs: int = 4
+    """Passes over each rollout when training the dynamics model (0 freezes it)."""
+    model_minibatches: int = 4
+    """Minibatches per pass of the dynamics model."""
+    model_loss_coef: float = 2.0
+    """c_T: the model trains on c_T·(L_T + L_r)."""
+    frame_prediction: str = "newest"
+    """Frame model: 'newest' (predict the new frame, copy the known ones) or 'all'."""
+
+
+@dataclass
+class Config:
+    """Everything ``pome run`` needs; saved as ``config.yaml`` and in every checkpoint."""
+
+    description: str = ""
+    """One line describing the preset."""
+    seed: int = 1
+    """Seed of the envs, the network initialisation and all sampling."""
+    device: str = "auto"
+    """'auto' (CUDA when present), 'cpu' or 'cuda'."""
+    torch_threads: int = 0
+    """torch intra-op threads (0: torch's default)."""
+    track: bool = False
+    """Log to Weights & Biases (offline without credentials)."""
+    wandb_project: str = "pome"
+    """W&B project."""
+    wandb_entity: str | None = None
+    """W&B entity (team or user)."""
+    checkpoint_every: int = 25
+    """Write checkpoints/latest.pt every this many iterations."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    pome: PomeConfig = field(default_factory=PomeConfig)
+
+    @property
+    def batch_size(self) -> int:
+        """Samples per rollout: ``num_envs × num_steps``."""
+        return self.env.num_envs * self.ppo.num_steps
+
+    @property
+    def minibatch_size(self) -> int:
+        """Samples per minibatch."""
+        return self.batch_size // self.ppo.num_minibatches
+
+    @property
+    def num_iterations(self) -> int:
+        """Rollout-and-update iterations: ``total_timesteps // batch_size``."""
+        return self.ppo.total_timesteps // self.batch_size
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+
+def _validate(cfg: Config) -> None:
+    def need(ok: bool, message: str) -> None:
+        if not ok:
+            raise UserError(f"invalid config: {message}")
+
+    env, ppo, pome = cfg.env, cfg.ppo, cfg.pome
+    need(env.num_envs >= 1, f"env.num_envs must be >= 1, got {env.num_envs}")
+    need(env.vectorization in ("sync", "async"), "env.vectorization must be 'sync' or 'async'")
+    need(ppo.num_steps >= 1, f"ppo.num_steps must be >= 1, got {ppo.num_steps}")
+    need(ppo.update_epochs >= 1, "ppo.update_epochs must be >= 1")
+    need(ppo.num_minibatches >= 1, "ppo.num_minibatches must be >= 1")
+    need(
+        cfg.batch_size % ppo.num_minibatches == 0,
+        f"env.num_envs x ppo.num_steps = {cfg.batch_size} is not divisible by "
+        f"ppo.num_minibatches = {ppo.num_minibatches}",
+    )
+    need(
+        ppo.total_timesteps >= cfg.batch_size,
+        f"ppo.total_timesteps = {ppo.total_timesteps} is less than one rollout "
+        f"(env.num_envs x ppo.num_steps = {cfg.batch_size})",
+    )
+    for name in ("gamma", "gae_lambda"):
+        value = getattr(ppo, name)
+        need(0.0 <= value <= 1.0, f"ppo.{name} must be in [0, 1], got {value}")
+    need(ppo.learning_rate > 0, "ppo.learning_rate must be > 0")
+    need(ppo.clip_coef > 0, "ppo.clip_coef must be > 0")
+    need(ppo.max_grad_norm > 0, "ppo.max_grad_norm must be > 0")
+    need(ppo.kl_coef >= 0, "ppo.kl_coef must be >= 0")
+    need(pome.target in ("pome", "model_free", "model_based"),
+         f"pome.target must be 'pome', 'model_free' or 'model_based', got {pome.target!r}")
+    need(math.isfinite(pome.alpha) and pome.alpha >= 0, "pome.alpha must be >= 0")
+    need(pome.alpha_schedule in ("constant", "linear"),
+         f"pome.alpha_schedule must be 'constant' or 'linear', got {pome.alpha_schedule!r}")
+    need(pome.model_epochs >= 0, "pome.model_epochs must be >= 0")
+    need(pome.model_minibatches >= 1, "pome.model_minibatches must be >= 1")
+    need(pome.frame_prediction in ("newest", "all"),
+         "pome.frame_prediction must be 'newest' or 'all'")
+    need(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"),
+         f"device must be 'auto', 'cpu' or 'cuda', got {cfg.device!r}")
+    need(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+
+
+# --------------------------------------------------------------------------- schema keys
+def config_keys(schema: type = Config, prefix: str = "") -> list[str]:
+    """Every dotted key of the schema, e.g. ``ppo.num_steps``."""
+    keys = []
+    for f in fields(schema):
+        name = prefix + f.name
+        default = f.default_factory() if callable(f.default_factory) else f.default  # type: ignore[misc]
+        if is_dataclass(default):
+            keys.extend(config_keys(type(default), name + "."))
+        else:
+            keys.append(name)
+    return keys
+
+
+@cache
+def field_docs(schema: type = Config, prefix: str = "") -> dict[str, str]:
+    """The one-line doc of every dotted key, read from the attribute docstrings above."""
+    docs: dict[str, str] = {}
+    tree = ast.parse(inspect.getsource(schema))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for node, nxt in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+        ):
+            docs[prefix + node.target.id] = str(nxt.value.value)
+    for f in fields(schema):
+        default = f.default_factory() if callable(f.default_factory) else f.default  # type: ignore[misc]
+        if is_dataclass(default):
+            docs.update(field_docs(type(default), prefix + f.name + "."))
+    return docs
+
+
+def _flatten(container: Any, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if isinstance(container, dict):
+        for k, v in container.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: container}
+
+
+def check_keys(values: dict[str, Any], where: str) -> None:
+    """Raises :class:`UserError` for a key the schema lacks, with a suggestion."""
+    known = config_keys()
+    groups = {k.split(".")[0] for k in known if "." in k}
+    for key in _flatten(values):
+        if key in known:
+            continue
+        if key in groups:
+            raise UserError(f"{where}: '{key}' is a group; set one of its keys, e.g. '{key}.…'")
+        raise UserError(f"unknown config key '{key}' in {where}{did_you_mean(key, known)}")
+
+
+def parse_overrides(overrides: list[str]) -> DictConfig:
+    """``["ppo.num_steps=64", ...]`` → a DictConfig, with clear errors for bad items."""
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise UserError(f"override '{item}' is not of the form KEY=VALUE")
+    try:
+        cfg = OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as exc:
+        raise UserError(f"cannot parse overrides: {_one_line(exc)}") from None
+    check_keys(OmegaConf.to_container(cfg), "overrides")  # type: ignore[arg-type]
+    return cfg
+
+
+# ------------------------------------------------------------------------------- presets
+def preset_names() -> list[str]:
+    """The presets that ship with the package, sorted."""
+    files = resources.files("pome_cli.presets")
+    return sorted(p.name[: -len(".yaml")] for p in files.iterdir() if p.name.endswith(".yaml"))
+
+
+def load_preset(name: str) -> DictConfig:
+    """The preset's YAML as a DictConfig; :class:`UserError` if it does not exist."""
+    names = preset_names()
+    if name not in names:
+        raise UserError(
+            f"unknown preset '{name}'{did_you_mean(name, names)}; known presets: "
+            + ", ".join(names)
+        )
+    text = resources.files("pome_cli.presets").joinpath(f"{name}.yaml").read_text()
+    cfg = OmegaConf.create(text)
+    check_keys(OmegaConf.to_container(cfg), f"preset '{name}'")  # type: ignore[arg-type]
+    return cfg  # type: ignore[return-value]
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split("\n")[0].split())
+
+
+def _type_error(exc: OmegaConfBaseException) -> UserError:
+    key = getattr(exc, "full_key", None) or "?"
+    value = getattr(exc, "value", None)
+    return UserError(f"config value {key}={value!r} has the wrong type: {_one_line(exc)}")
+
+
+def resolve(
+    preset: str | DictConfig | None = DEFAULT_PRESET,
+    overrides: list[str] | None = None,
+    options: dict[str, Any] | None = None,
+) -> Config:
+    """Schema ← preset ← CLI options ← overrides, validated, as a :class:`Config`."""
+    layers = [OmegaConf.structured(Config)]
+    if isinstance(preset, str):
+        layers.append(load_preset(preset))
+    elif preset is not None:
+        check_keys(OmegaConf.to_container(preset), "config")  # type: ignore[arg-type]
+        layers.append(preset)
+    if options:
+        layers.append(OmegaConf.create({k: v for k, v in _nest(options).items()}))
+    if overrides:
+        layers.append(parse_overrides(overrides))
+    try:
+        merged = OmegaConf.merge(*layers)
+        return OmegaConf.to_object(merged)  # type: ignore[return-value]
+    except UserError:
+        raise
+    except OmegaConfBaseException as exc:
+        raise _type_error(exc) from None
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def to_yaml(cfg: Config) -> str:
+    """The resolved config as YAML."""
+    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """The resolved config as plain containers (what checkpoints store)."""
+    return OmegaConf.to_container(OmegaConf.structured(cfg))  # type: ignore[return-value]
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """A :class:`Config` from :func:`to_dict`'s output (checkpoints, ``config.yaml``)."""
+    return resolve(OmegaConf.create(data))

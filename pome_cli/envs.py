@@ -1,0 +1,177 @@
+"""Environment names and construction: Atari (ale-py), MinAtar, and any Gymnasium id.
+
+* Atari games go through ale-py's native ``AtariVectorEnv`` with the NoFrameskip-v4 / ppo2
+  protocol: no sticky actions, 4 frames per step max-pooled, 84×84 grayscale, 4 stacked
+  frames, up to 30 no-op starts, FIRE on reset, a 108,000-frame cap; then
+  :class:`~pome_cli.env_wrappers.AtariLearningSignals` for life-loss terminals, clipped
+  rewards and raw whole-game scores. Paper names (``Seaquest``, ``MontezumaRevenge``), ROM ids
+  (``seaquest``) and Gymnasium ids (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``) all work;
+  the settings are ours, not those of the registered id.
+* MinAtar ids (``MinAtar/Breakout-v1``) need the ``minatar`` extra.
+* Any other Gymnasium id goes through ``gymnasium.make_vec`` with SAME_STEP autoreset.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import re
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+
+import gymnasium as gym
+from gymnasium.vector import AutoresetMode, VectorEnv
+
+from pome_cli.config import EnvConfig
+from pome_cli.env_wrappers import AtariLearningSignals, EpisodeStatistics
+from pome_cli.errors import UserError
+from pome_cli.suggest import did_you_mean
+
+__all__ = [
+    "MINATAR_GAMES",
+    "EnvSpec",
+    "make_envs",
+    "paper_games",
+    "resolve_env",
+]
+
+MINATAR_GAMES = ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")
+"""MinAtar's five games; their ids are ``MinAtar/<Game>-v1`` (minimal action sets)."""
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A resolved environment name."""
+
+    family: str
+    """'atari', 'minatar' or 'gym'."""
+    name: str
+    """The ROM id (atari) or the Gymnasium id."""
+    display: str
+    """A short name for run directories and tables."""
+
+
+@cache
+def paper_games() -> tuple[str, ...]:
+    """The 49 Atari games of the paper's tables, in the tables' order and spelling."""
+    text = resources.files("pome_cli").joinpath("paper_data/table1_ppo_vs_pome_decay.csv")
+    with text.open() as f:
+        return tuple(row["game"] for row in csv.DictReader(f))
+
+
+@cache
+def _rom_ids() -> frozenset[str]:
+    from ale_py import roms
+
+    return frozenset(roms.get_all_rom_ids())
+
+
+def _snake(name: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def atari_rom_id(name: str) -> str | None:
+    """The ROM id of an Atari game name, or ``None``."""
+    base = name
+    if base.startswith("ALE/"):
+        base = base[4:]
+    base = re.sub(r"(NoFrameskip)?-v\d+$", "", base)
+    base = re.sub(r"Deterministic$", "", base)
+    ids = _rom_ids()
+    for candidate in (base, _snake(base), base.lower()):
+        if candidate in ids:
+            return candidate
+    squashed = {rom.replace("_", ""): rom for rom in ids}
+    return squashed.get(base.lower().replace("_", ""))
+
+
+def _display_atari(rom: str) -> str:
+    for game in paper_games():
+        if _snake(game) == rom:
+            return game
+    return "".join(part.capitalize() for part in rom.split("_"))
+
+
+def _ensure_minatar() -> None:
+    try:
+        import minatar.gym as minatar_gym
+    except ImportError:
+        raise UserError(
+            "MinAtar is not installed: pip install \"pome-rl[minatar]\""
+        ) from None
+    if "MinAtar/Breakout-v1" not in gym.registry:
+        minatar_gym.register_envs()
+
+
+def resolve_env(name: str) -> EnvSpec:
+    """Which family an env name belongs to; :class:`UserError` with suggestions if none."""
+    if name.startswith("MinAtar/") or name.lower().startswith("minatar/"):
+        game = name.split("/", 1)[1]
+        for known in MINATAR_GAMES:
+            for version in ("v0", "v1"):
+                if game.lower() in (known.lower(), f"{known}-{version}".lower()):
+                    _ensure_minatar()
+                    suffix = version if game.lower().endswith(version) else "v1"
+                    return EnvSpec("minatar", f"MinAtar/{known}-{suffix}", f"MinAtar-{known}")
+        choices = [f"MinAtar/{g}-v1" for g in MINATAR_GAMES]
+        raise UserError(f"unknown MinAtar game '{name}'{did_you_mean(name, choices)}")
+    rom = atari_rom_id(name)
+    if rom is not None:
+        return EnvSpec("atari", rom, _display_atari(rom))
+    if name in gym.registry:
+        return EnvSpec("gym", name, name.replace("/", "-"))
+    choices = list(paper_games()) + sorted(_rom_ids()) + [
+        f"MinAtar/{g}-v1" for g in MINATAR_GAMES
+    ] + [k for k in gym.registry if not k.startswith("ALE/")]
+    raise UserError(
+        f"unknown environment '{name}'{did_you_mean(name, choices)}; "
+        "see 'pome envs' for the supported names"
+    )
+
+
+def make_envs(env_cfg: EnvConfig, *, render_mode: str | None = None) -> tuple[VectorEnv, EnvSpec]:
+    """The learner's vector env (SAME_STEP autoreset, episode statistics in info)."""
+    spec = resolve_env(env_cfg.id)
+    if spec.family == "atari":
+        from ale_py.vector_env import AtariVectorEnv
+
+        threads = env_cfg.num_threads or min(os.cpu_count() or 1, env_cfg.num_envs)
+        base = AtariVectorEnv(
+            spec.name,
+            env_cfg.num_envs,
+            num_threads=threads,
+            autoreset_mode=AutoresetMode.SAME_STEP,
+            max_num_frames_per_episode=env_cfg.max_episode_frames,
+            repeat_action_probability=env_cfg.repeat_action_probability,
+            frameskip=env_cfg.frame_skip,
+            stack_num=env_cfg.frame_stack,
+            img_height=84,
+            img_width=84,
+            grayscale=True,
+            maxpool=True,
+            noop_max=env_cfg.noop_max,
+            episodic_life=False,
+            life_loss_info=False,
+            reward_clipping=False,
+            use_fire_reset=True,
+        )
+        envs: VectorEnv = AtariLearningSignals(
+            base,
+            life_loss_terminal=env_cfg.life_loss_terminal,
+            clip_rewards=env_cfg.clip_rewards,
+        )
+        return envs, spec
+    kwargs = {}
+    if env_cfg.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = env_cfg.max_episode_steps
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    base = gym.make_vec(
+        spec.name,
+        num_envs=env_cfg.num_envs,
+        vectorization_mode=env_cfg.vectorization,
+        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+        **kwargs,
+    )
+    return EpisodeStatistics(base), spec

@@ -1,0 +1,200 @@
+"""``pome eval``: play whole games with a checkpoint's policy and report raw scores."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pome_cli import config as config_mod
+from pome_cli.agents import build_agent
+from pome_cli.checkpoint import load_checkpoint
+from pome_cli.envs import make_envs
+from pome_cli.errors import UserError
+
+__all__ = ["EvalResult", "evaluate_checkpoint", "grid_to_rgb"]
+
+
+@dataclass
+class EvalResult:
+    """Scores (raw game points) and lengths (agent steps) of the evaluated games."""
+
+    env: str
+    scores: list[float]
+    lengths: list[int]
+    global_step: int
+    deterministic: bool
+    seed: int
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.scores))
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.scores))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "env": self.env,
+            "episodes": len(self.scores),
+            "scores": self.scores,
+            "lengths": self.lengths,
+            "mean": self.mean,
+            "std": self.std,
+            "min": float(np.min(self.scores)),
+            "max": float(np.max(self.scores)),
+            "mean_length": float(np.mean(self.lengths)),
+            "global_step": self.global_step,
+            "deterministic": self.deterministic,
+            "seed": self.seed,
+        }
+
+
+def grid_to_rgb(grid: np.ndarray, scale: int = 16) -> np.ndarray:
+    """A MinAtar ``(H, W, C)`` boolean grid as an RGB image, one colour per channel."""
+    channels = grid.shape[-1]
+    rng = np.random.default_rng(0)
+    palette = np.concatenate(
+        [np.zeros((1, 3)), rng.integers(60, 256, size=(channels, 3))]
+    ).astype(np.uint8)
+    index = np.where(grid.any(-1), grid.argmax(-1) + 1, 0)
+    image = palette[index]
+    return image.repeat(scale, 0).repeat(scale, 1)
+
+
+def _frame(family: str, obs: np.ndarray, envs: Any) -> np.ndarray | None:
+    if family == "atari":
+        gray = obs[0, -1]
+        return np.stack([gray] * 3, axis=-1).repeat(2, 0).repeat(2, 1)
+    if family == "minatar":
+        return grid_to_rgb(np.asarray(obs[0], dtype=bool))
+    try:
+        frames = envs.render()
+    except Exception:
+        return None
+    if frames is None:
+        return None
+    first = frames[0] if isinstance(frames, (tuple, list)) else frames
+    return None if first is None else np.asarray(first, dtype=np.uint8)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    *,
+    episodes: int = 10,
+    seed: int | None = None,
+    deterministic: bool = False,
+    video_frames: list[np.ndarray] | None = None,
+    device: str = "cpu",
+) -> EvalResult:
+    """Plays ``episodes`` whole games; appends the first game's frames to ``video_frames``."""
+    if episodes < 1:
+        raise UserError("--episodes must be >= 1")
+    state = load_checkpoint(checkpoint)
+    try:
+        cfg = config_mod.from_dict(state["config"])
+    except UserError as exc:
+        raise UserError(f"checkpoint {checkpoint} has an incompatible config: {exc}") from None
+    num_envs = min(episodes, cfg.env.num_envs)
+    env_cfg = dataclasses.replace(cfg.env, num_envs=num_envs)
+    render = "rgb_array" if video_frames is not None else None
+    envs, spec = make_envs(env_cfg, render_mode=render if _needs_render(cfg.env.id) else None)
+    try:
+        agent = build_agent(envs.single_observation_space, envs.single_action_space)
+        try:
+            agent.load_state_dict(state["agent"])
+        except (RuntimeError, KeyError) as exc:
+            first = str(exc).splitlines()[0]
+            raise UserError(
+                f"checkpoint {checkpoint} does not fit its env's network: {first}"
+            ) from None
+        agent.to(device).eval()
+        seed = cfg.seed + 10_000 if seed is None else seed
+        generator = torch.Generator(device=device)
+        generator.manual_seed(seed)
+        quota = np.full(num_envs, episodes // num_envs)
+        quota[: episodes % num_envs] += 1
+        done_count = np.zeros(num_envs, dtype=int)
+        scores: list[float] = []
+        lengths: list[int] = []
+        obs, _ = envs.reset(seed=seed)
+        recording = video_frames is not None
+        if recording:
+            frame = _frame(spec.family, obs, envs)
+            if frame is not None:
+                video_frames.append(frame)
+        while (done_count < quota).any():
+            with torch.no_grad():
+                logits, _ = agent(torch.from_numpy(obs).to(device))
+                if deterministic:
+                    actions = logits.argmax(-1)
+                else:
+                    from pome_cli.learner import sample_actions
+
+                    actions, _ = sample_actions(logits, generator)
+            obs, _, _, _, info = envs.step(actions.cpu().numpy())
+            if recording:
+                frame = _frame(spec.family, obs, envs)
+                if frame is not None:
+                    video_frames.append(frame)
+            if "_episode" in info:
+                for i in np.flatnonzero(info["_episode"]):
+                    if i == 0 and recording:
+                        recording = False
+                    if done_count[i] < quota[i]:
+                        done_count[i] += 1
+                        scores.append(float(info["episode"]["r"][i]))
+                        lengths.append(int(info["episode"]["l"][i]))
+    finally:
+        envs.close()
+    return EvalResult(
+        env=spec.display,
+        scores=scores,
+        lengths=lengths,
+        global_step=int(state["global_step"]),
+        deterministic=deterministic,
+        seed=seed,
+    )
+
+
+def _needs_render(env_id: str) -> bool:
+    from pome_cli.envs import resolve_env
+
+    return resolve_env(env_id).family == "gym"
+
+
+def write_video(path: str | Path, frames: list[np.ndarray], fps: int = 30) -> None:
+    """Writes frames as MP4 (imageio-ffmpeg) or GIF (by the file's suffix)."""
+    import imageio.v2 as imageio
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise UserError(f"--video must end in .mp4 or .gif, got {path.name}")
+    if not frames:
+        raise UserError("no frames to write: this env does not render")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{suffix}")
+    try:
+        if suffix == ".gif":
+            imageio.mimsave(tmp, frames, duration=1000 / fps, loop=0)
+        else:
+            height, width = frames[0].shape[:2]
+            pad = [(0, (-height) % 16), (0, (-width) % 16), (0, 0)]
+            frames = [np.pad(f, pad) for f in frames]
+            imageio.mimsave(tmp, frames, fps=fps, macro_block_size=16)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def fmt(x: float) -> str:
+    """A score for the table."""
+    return "nan" if math.isnan(x) else f"{x:,.2f}"

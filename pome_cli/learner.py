@@ -1,0 +1,471 @@
+"""The PPO learner: one implementation for every preset.
+
+Each iteration collects ``num_steps`` steps from ``num_envs`` envs through
+:class:`wrappers.PomeVectorWrapper`, reads the rollout's ``advantages`` and ``returns`` (POME,
+plain GAE or model-based, as ``pome.target`` says) from ``info["pome"]``, and updates the
+actor-critic on the PPO objective of the paper (eq. pome-obj)::
+
+    L = −L^clip(θ) + β·KL[π_old || π_θ] − c_ent·H[π_θ] + c_v·L_v(φ)
+
+with advantages normalised per minibatch, global gradient clipping and the learning rate
+annealed linearly to 0. The dynamics model's own loss ``c_T·(L_T + L_r)`` is trained by the
+wrapper on the same rollout, at the same (annealed) learning rate unless ``pome.model_lr``
+sets one.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from pome_cli import __version__
+from pome_cli import config as config_mod
+from pome_cli.agents import ActorCritic, build_agent
+from pome_cli.checkpoint import save_checkpoint
+from pome_cli.config import Config
+from pome_cli.envs import EnvSpec, make_envs
+from pome_cli.run_logger import RunLogger
+from wrappers import PomeVectorWrapper, pome_math
+
+__all__ = ["StopFlag", "TrainResult", "Trainer", "resolve_device"]
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` → CUDA when present, else CPU."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        from pome_cli.errors import UserError
+
+        raise UserError("device 'cuda' was asked for but no CUDA device is available")
+    return torch.device(name)
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM while installed; the learner checks it between env steps."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+
+    def install(self) -> StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def uninstall(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
+@dataclass
+class TrainResult:
+    """How a call of :meth:`Trainer.train` ended."""
+
+    status: str
+    """'finished' or 'interrupted'."""
+    global_step: int
+    iteration: int
+    checkpoint: Path | None
+    episodes: list[tuple[int, float, int]] = field(default_factory=list)
+    """Every (global_step, score, length) finished during this call."""
+
+
+def sample_actions(
+    logits: torch.Tensor, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Categorical sampling by the Gumbel-max trick with an explicit generator."""
+    u = torch.rand(logits.shape, generator=generator, device=logits.device)
+    u = u.clamp_(min=torch.finfo(u.dtype).tiny)
+    actions = torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
+    logprobs = torch.log_softmax(logits, dim=-1).gather(1, actions[:, None]).squeeze(1)
+    return actions, logprobs
+
+
+def _weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return (x * w).sum() / w.sum().clamp_min(1.0)
+
+
+def _mean_or_nan(values: list[float] | list[int]) -> float:
+    return float(np.mean(values)) if values else float("nan")
+
+
+def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
+    """``1 − Var[y − ŷ] / Var[y]`` (NaN when ``Var[y] = 0``)."""
+    var_y = float(np.var(y_true))
+    return float("nan") if var_y == 0 else 1.0 - float(np.var(y_true - y_pred)) / var_y
+
+
+class Trainer:
+    """Builds the envs, the agent and the wrapper for a config, and trains them."""
+
+    def __init__(self, cfg: Config, *, device: torch.device | None = None) -> None:
+        self.cfg = cfg
+        self.device = device if device is not None else resolve_device(cfg.device)
+        if cfg.torch_threads > 0:
+            torch.set_num_threads(cfg.torch_threads)
+        self.raw_envs, self.spec = make_envs(cfg.env)
+        single_obs = self.raw_envs.single_observation_space
+        single_act = self.raw_envs.single_action_space
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            agent = build_agent(single_obs, single_act)
+        self.agent: ActorCritic = agent.to(self.device)
+        self.optimizer = torch.optim.Adam(
+            self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
+        )
+        pome = cfg.pome
+        self.envs = PomeVectorWrapper(
+            self.raw_envs,
+            self.agent.get_value,
+            num_steps=cfg.ppo.num_steps,
+            gamma=cfg.ppo.gamma,
+            gae_lambda=cfg.ppo.gae_lambda,
+            alpha=pome.alpha,
+            target=pome.target,
+            model_lr=pome.model_lr if pome.model_lr is not None else cfg.ppo.learning_rate,
+            model_epochs=pome.model_epochs,
+            model_minibatches=pome.model_minibatches,
+            model_loss_coef=pome.model_loss_coef,
+            model_max_grad_norm=cfg.ppo.max_grad_norm,
+            frame_prediction=pome.frame_prediction,
+            device=self.device,
+            seed=cfg.seed + 2,
+        )
+        self.action_generator = torch.Generator(device=self.device)
+        self.action_generator.manual_seed(cfg.seed)
+        self.minibatch_generator = torch.Generator()
+        self.minibatch_generator.manual_seed(cfg.seed + 1)
+        self.global_step = 0
+        self.iteration = 0
+
+    # ----------------------------------------------------------------------- summary
+    @property
+    def num_parameters(self) -> int:
+        """Trainable parameters of the agent and of the dynamics model."""
+        modules: list[nn.Module] = [self.agent]
+        if self.envs.dynamics_model is not None:
+            modules.append(self.envs.dynamics_model)
+        return sum(p.numel() for m in modules for p in m.parameters() if p.requires_grad)
+
+    def summary(self) -> str:
+        """One line: env, observation shape, actions, parameters."""
+        obs = self.raw_envs.single_observation_space
+        act = self.raw_envs.single_action_space
+        model = self.envs.dynamics_model
+        model_params = 0 if model is None else sum(p.numel() for p in model.parameters())
+        agent_params = sum(p.numel() for p in self.agent.parameters())
+        return (
+            f"env {self.spec.display} ({self.spec.family}, {self.cfg.env.num_envs} envs) | "
+            f"obs {tuple(obs.shape)} {obs.dtype} | actions {act.n} | "
+            f"agent {agent_params:,} params | dynamics model {model_params:,} params | "
+            f"target {self.cfg.pome.target} | device {self.device}"
+        )
+
+    # ------------------------------------------------------------------ checkpointing
+    def _rng_state(self) -> dict[str, Any]:
+        return {
+            "action": self.action_generator.get_state(),
+            "minibatch": self.minibatch_generator.get_state(),
+        }
+
+    def state_dict(self, rng: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Everything a checkpoint holds at an iteration boundary."""
+        return {
+            "config": config_mod.to_dict(self.cfg),
+            "agent": self.agent.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "wrapper": self.envs.state_dict(),
+            "global_step": self.global_step,
+            "iteration": self.iteration,
+            "rng": rng if rng is not None else self._rng_state(),
+            "env": self.spec.__dict__,
+            "pome_version": __version__,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores a checkpoint's agent, optimizers, wrapper state, counters and RNGs."""
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.envs.load_state_dict(state["wrapper"])
+        self.global_step = int(state["global_step"])
+        self.iteration = int(state["iteration"])
+        rng = state.get("rng", {})
+        if "action" in rng:
+            self.action_generator.set_state(rng["action"])
+        if "minibatch" in rng:
+            self.minibatch_generator.set_state(rng["minibatch"])
+
+    # ------------------------------------------------------------------- schedules
+    def schedule_fraction(self, iteration: int) -> float:
+        """``f = 1 − (iteration − 1) / num_iterations``: 1 at the first iteration, → 0."""
+        return 1.0 - (iteration - 1.0) / self.cfg.num_iterations
+
+    def learning_rate(self, iteration: int) -> float:
+        ppo = self.cfg.ppo
+        return ppo.learning_rate * (self.schedule_fraction(iteration) if ppo.anneal_lr else 1.0)
+
+    def alpha(self, iteration: int) -> float:
+        pome = self.cfg.pome
+        if pome.alpha_schedule == "linear":
+            return pome.alpha * self.schedule_fraction(iteration)
+        return pome.alpha
+
+    def model_lr(self, iteration: int) -> float:
+        pome = self.cfg.pome
+        if pome.model_lr is not None:
+            return pome.model_lr
+        return self.learning_rate(iteration)
+
+    # ----------------------------------------------------------------------- training
+    def train(
+        self,
+        run_dir: Path,
+        logger: RunLogger,
+        *,
+        stop: StopFlag | None = None,
+        on_iteration: Callable[[dict[str, Any]], None] | None = None,
+        on_episode: Callable[[int, float, int], None] | None = None,
+        max_iterations: int | None = None,
+    ) -> TrainResult:
+        """Trains until ``num_iterations`` (or ``max_iterations`` more), or until stopped.
+
+        Writes ``checkpoints/latest.pt`` every ``checkpoint_every`` iterations and when
+        stopped, and ``checkpoints/final.pt`` at the end.
+        """
+        cfg, dev = self.cfg, self.device
+        ckpt_dir = Path(run_dir) / "checkpoints"
+        num_steps, num_envs = cfg.ppo.num_steps, cfg.env.num_envs
+        obs_space = self.raw_envs.single_observation_space
+        obs_buf = torch.zeros((num_steps, num_envs, *obs_space.shape),
+                              dtype=torch.from_numpy(np.zeros(0, obs_space.dtype)).dtype,
+                              device=dev)
+        actions_buf = torch.zeros((num_steps, num_envs), dtype=torch.long, device=dev)
+        logprobs_buf = torch.zeros((num_steps, num_envs), device=dev)
+        logits_buf = torch.zeros(
+            (num_steps, num_envs, int(self.raw_envs.single_action_space.n)), device=dev
+        )
+        episodes: list[tuple[int, float, int]] = []
+        recent: deque[float] = deque(maxlen=100)
+
+        start_iteration = self.iteration + 1
+        end_iteration = cfg.num_iterations
+        if max_iterations is not None:
+            end_iteration = min(end_iteration, self.iteration + max_iterations)
+        env_seed = cfg.seed if self.iteration == 0 else cfg.seed + 7919 * self.iteration
+        next_obs, _ = self.envs.reset(seed=env_seed)
+        start_time, start_step = time.perf_counter(), self.global_step
+
+        for iteration in range(start_iteration, end_iteration + 1):
+            rng_at_start = self._rng_state()
+            lr = self.learning_rate(iteration)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            self.envs.model_lr = self.model_lr(iteration)
+            self.envs.alpha = self.alpha(iteration)
+
+            t_rollout = time.perf_counter()
+            info: dict[str, Any] = {}
+            for step in range(num_steps):
+                obs_t = torch.from_numpy(next_obs).to(dev, non_blocking=True)
+                obs_buf[step] = obs_t
+                with torch.no_grad():
+                    logits, value = self.agent(obs_t)
+                    action, logprob = sample_actions(logits, self.action_generator)
+                actions_buf[step] = action
+                logprobs_buf[step] = logprob
+                logits_buf[step] = logits
+                self.envs.provide_values(value)
+                next_obs, _, _, _, info = self.envs.step(action.cpu().numpy())
+                if "_episode" in info:
+                    step_now = self.global_step + (step + 1) * num_envs
+                    for i in np.flatnonzero(info["_episode"]):
+                        score = float(info["episode"]["r"][i])
+                        length = int(info["episode"]["l"][i])
+                        episodes.append((step_now, score, length))
+                        recent.append(score)
+                        logger.log_episode(step_now, score, length)
+                        if on_episode is not None:
+                            on_episode(step_now, score, length)
+                if stop:
+                    return self._interrupt(ckpt_dir, rng_at_start, episodes, logger)
+            rollout_s = time.perf_counter() - t_rollout
+            self.global_step += num_steps * num_envs
+            rollout = info[self.envs.info_key]
+
+            t_update = time.perf_counter()
+            stats = self._update(obs_buf, actions_buf, logprobs_buf, logits_buf, rollout)
+            update_s = time.perf_counter() - t_update
+            self.iteration = iteration
+
+            valid = rollout["valid"]
+            iter_start = self.global_step - num_steps * num_envs
+            iter_scores = [s for (g, s, _) in episodes if g > iter_start]
+            iter_lengths = [n for (g, _, n) in episodes if g > iter_start]
+            sps = (self.global_step - start_step) / max(time.perf_counter() - start_time, 1e-9)
+            metrics = {
+                "global_step": self.global_step,
+                "iteration": iteration,
+                "charts/SPS": sps,
+                "charts/learning_rate": lr,
+                "charts/episodic_return": _mean_or_nan(iter_scores),
+                "charts/episodic_length": _mean_or_nan(iter_lengths),
+                **stats,
+                "pome/bonus_mean": float(rollout["bonuses"][valid].mean()),
+                "pome/bonus_abs_mean": float(np.abs(rollout["bonuses"][valid]).mean()),
+                "pome/discrepancy_median": rollout["discrepancy_median"],
+                "pome/alpha": rollout["alpha"],
+                "pome/model_loss": rollout["model_loss"],
+                "pome/reward_model_loss": rollout["reward_model_loss"],
+                "pome/model_train_loss": rollout["model_train_loss"],
+                "time/rollout_s": rollout_s,
+                "time/update_s": update_s,
+                "recent_score": float(np.mean(recent)) if recent else float("nan"),
+            }
+            logger.log_iteration(metrics)
+            if on_iteration is not None:
+                on_iteration(metrics)
+            if iteration % cfg.checkpoint_every == 0 and iteration < cfg.num_iterations:
+                save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
+            if stop:
+                return self._interrupt(ckpt_dir, None, episodes, logger)
+
+        if self.iteration >= cfg.num_iterations:
+            state = self.state_dict()
+            save_checkpoint(ckpt_dir / "latest.pt", state)
+            save_checkpoint(ckpt_dir / "final.pt", state)
+            return TrainResult("finished", self.global_step, self.iteration,
+                               ckpt_dir / "final.pt", episodes)
+        save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
+        return TrainResult("paused", self.global_step, self.iteration,
+                           ckpt_dir / "latest.pt", episodes)
+
+    def _interrupt(
+        self,
+        ckpt_dir: Path,
+        rng: dict[str, Any] | None,
+        episodes: list[tuple[int, float, int]],
+        logger: RunLogger,
+    ) -> TrainResult:
+        """Saves the state of the last completed iteration (a partial rollout is dropped)."""
+        path = ckpt_dir / "latest.pt"
+        save_checkpoint(path, self.state_dict(rng))
+        return TrainResult("interrupted", self.global_step, self.iteration, path, episodes)
+
+    def _update(
+        self,
+        obs_buf: torch.Tensor,
+        actions_buf: torch.Tensor,
+        logprobs_buf: torch.Tensor,
+        logits_buf: torch.Tensor,
+        rollout: dict[str, Any],
+    ) -> dict[str, float]:
+        """The PPO update over one rollout."""
+        cfg, ppo, dev = self.cfg, self.cfg.ppo, self.device
+        batch = cfg.batch_size
+        b_obs = obs_buf.reshape(batch, *obs_buf.shape[2:])
+        b_actions = actions_buf.reshape(batch)
+        b_logprobs = logprobs_buf.reshape(batch)
+        b_old_logp_all = torch.log_softmax(logits_buf.reshape(batch, -1), dim=-1)
+        b_advantages = torch.from_numpy(rollout["advantages"]).to(dev).reshape(batch)
+        b_returns = torch.from_numpy(rollout["returns"]).to(dev).reshape(batch)
+        b_values = torch.from_numpy(rollout["values"]).to(dev).reshape(batch)
+        b_valid = torch.from_numpy(rollout["valid"]).to(dev).reshape(batch).float()
+
+        clipfracs: list[float] = []
+        approx_kl = old_approx_kl = torch.zeros((), device=dev)
+        for _epoch in range(ppo.update_epochs):
+            order = torch.randperm(batch, generator=self.minibatch_generator).to(dev)
+            for mb_inds in order.split(cfg.minibatch_size):
+                logits, newvalue = self.agent(b_obs[mb_inds])
+                logp_all = torch.log_softmax(logits, dim=-1)
+                newlogprob = logp_all.gather(1, b_actions[mb_inds, None]).squeeze(1)
+                entropy = -(logp_all.exp() * logp_all).sum(-1)
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+                w = b_valid[mb_inds]
+
+                with torch.no_grad():
+                    old_approx_kl = _weighted_mean(-logratio, w)
+                    approx_kl = _weighted_mean((ratio - 1) - logratio, w)
+                    clipfracs.append(
+                        float(_weighted_mean(((ratio - 1.0).abs() > ppo.clip_coef).float(), w))
+                    )
+
+                mb_adv = b_advantages[mb_inds]
+                if ppo.norm_adv:
+                    mean = _weighted_mean(mb_adv, w)
+                    var = _weighted_mean((mb_adv - mean) ** 2, w)
+                    mb_adv = (mb_adv - mean) / (var.sqrt() + 1e-8)
+
+                # Clipped surrogate l^POME (eq. pome-obj), as a loss.
+                pg_loss1 = -mb_adv * ratio
+                pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - ppo.clip_coef, 1 + ppo.clip_coef)
+                pg_loss = _weighted_mean(torch.max(pg_loss1, pg_loss2), w)
+
+                # L_v(φ) = mean [Â_t + V_t − V_φ(s_t)]² (returns = Â + V).
+                mb_returns = b_returns[mb_inds]
+                if ppo.clip_vloss:
+                    v_clipped = b_values[mb_inds] + torch.clamp(
+                        newvalue - b_values[mb_inds], -ppo.clip_coef, ppo.clip_coef
+                    )
+                    v_loss = _weighted_mean(
+                        torch.max((newvalue - mb_returns) ** 2, (v_clipped - mb_returns) ** 2), w
+                    )
+                else:
+                    v_loss = pome_math.value_loss(newvalue, mb_returns, w)
+
+                # β·KL[π_old(·|s) || π_θ(·|s)].
+                old_logp = b_old_logp_all[mb_inds]
+                kl = _weighted_mean((old_logp.exp() * (old_logp - logp_all)).sum(-1), w)
+                entropy_loss = _weighted_mean(entropy, w)
+                loss = (
+                    pg_loss
+                    - ppo.ent_coef * entropy_loss
+                    + ppo.vf_coef * v_loss
+                    + (ppo.kl_coef * kl if ppo.kl_coef > 0 else 0.0)
+                )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.agent.parameters(), ppo.max_grad_norm)
+                self.optimizer.step()
+            if ppo.target_kl is not None and float(approx_kl) > ppo.target_kl:
+                break
+
+        valid = rollout["valid"].reshape(-1)
+        y_pred = rollout["values"].reshape(-1)[valid]
+        y_true = rollout["returns"].reshape(-1)[valid]
+        return {
+            "losses/value_loss": float(v_loss.detach()),
+            "losses/policy_loss": float(pg_loss.detach()),
+            "losses/entropy": float(entropy_loss.detach()),
+            "losses/old_approx_kl": float(old_approx_kl),
+            "losses/approx_kl": float(approx_kl),
+            "losses/clipfrac": float(np.mean(clipfracs)) if clipfracs else 0.0,
+            "losses/explained_variance": explained_variance(y_pred, y_true),
+            "losses/kl_penalty": float(kl),
+        }
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def spec_of(state: dict[str, Any]) -> EnvSpec:
+    """The env spec a checkpoint recorded."""
+    return EnvSpec(**state["env"])

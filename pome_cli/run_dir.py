@@ -1,0 +1,79 @@
+"""Run directories: created atomically, recognised when resumed.
+
+A run directory holds ``config.yaml`` (the resolved config), ``metrics.csv``,
+``episodes.csv``, ``tensorboard/`` and ``checkpoints/{latest,final}.pt``. It is first built
+under a temporary name beside its target and renamed into place once ``config.yaml`` is
+written, so a directory with the run's name is always a complete run directory.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from pome_cli import config as config_mod
+from pome_cli.config import Config
+from pome_cli.errors import UserError
+
+CONFIG_FILE = "config.yaml"
+CHECKPOINTS = "checkpoints"
+
+
+def default_run_dir(cfg: Config, preset: str, display: str, root: Path = Path("runs")) -> Path:
+    """``runs/<env>__<preset>__seed<k>__<time>``."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return root / f"{display}__{preset}__seed{cfg.seed}__{stamp}"
+
+
+def create_run_dir(path: Path, cfg: Config) -> Path:
+    """Creates ``path`` with its ``config.yaml`` atomically; refuses an existing non-empty one."""
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        hint = " use --resume to continue it," if is_run_dir(path) else ""
+        raise UserError(f"run directory {path} already exists;{hint} or choose another --run-dir")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    try:
+        (tmp / CHECKPOINTS).mkdir()
+        (tmp / CONFIG_FILE).write_text(config_mod.to_yaml(cfg))
+        if path.exists():
+            path.rmdir()
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return path
+
+
+def is_run_dir(path: Path) -> bool:
+    """Whether ``path`` looks like a run directory (has ``config.yaml``)."""
+    return (Path(path) / CONFIG_FILE).is_file()
+
+
+def checkpoint_path(path: Path, which: str) -> Path:
+    """``path/checkpoints/<which>.pt``."""
+    return Path(path) / CHECKPOINTS / f"{which}.pt"
+
+
+def require_run_dir(path: Path) -> Path:
+    """``path`` if it is a run directory, else :class:`UserError`."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"--resume: {path} does not exist")
+    if not path.is_dir() or not is_run_dir(path):
+        raise UserError(f"--resume: {path} is not a run directory (no {CONFIG_FILE})")
+    return path
+
+
+def load_run_config(path: Path) -> Config:
+    """The config a run directory was started with."""
+    from omegaconf import OmegaConf
+
+    try:
+        data = OmegaConf.to_container(OmegaConf.load(Path(path) / CONFIG_FILE))
+    except Exception as exc:
+        raise UserError(f"cannot read {Path(path) / CONFIG_FILE}: {exc}") from None
+    return config_mod.from_dict(data)  # type: ignore[arg-type]

@@ -1,0 +1,180 @@
+"""What a run writes while it trains: metrics.csv, episodes.csv, TensorBoard, W&B.
+
+* ``metrics.csv``: one row per iteration, first column ``global_step``, names as in CleanRL.
+* ``episodes.csv``: ``global_step,score,length``, one row per finished game (raw score).
+* ``tensorboard/``: the same metrics as TensorBoard scalars.
+* W&B (``--track``): offline when there are no credentials; it never blocks the run.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import netrc
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from pome_cli.checkpoint import atomic_write_text
+
+METRIC_COLUMNS = (
+    "global_step",
+    "iteration",
+    "charts/SPS",
+    "charts/learning_rate",
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/old_approx_kl",
+    "losses/approx_kl",
+    "losses/clipfrac",
+    "losses/explained_variance",
+    "losses/kl_penalty",
+    "pome/bonus_mean",
+    "pome/bonus_abs_mean",
+    "pome/discrepancy_median",
+    "pome/alpha",
+    "pome/model_loss",
+    "pome/reward_model_loss",
+    "pome/model_train_loss",
+    "time/rollout_s",
+    "time/update_s",
+)
+"""The columns of ``metrics.csv``, in order."""
+
+EPISODE_COLUMNS = ("global_step", "score", "length")
+
+
+def _keep_rows_until(path: Path, columns: tuple[str, ...], last_step: int) -> None:
+    """Rewrites a CSV keeping the well-formed rows with ``global_step <= last_step``."""
+    if not path.exists():
+        return
+    kept = []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                complete = len(row) == len(columns) and None not in row.values()
+                if complete and int(float(row["global_step"])) <= last_step:
+                    kept.append(row)
+            except (TypeError, ValueError):
+                continue
+    lines = [",".join(columns)] + [",".join(str(r[c]) for c in columns) for r in kept]
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _have_wandb_credentials() -> bool:
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    try:
+        return netrc.netrc().authenticators("api.wandb.ai") is not None
+    except (FileNotFoundError, netrc.NetrcParseError, OSError):
+        return False
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return "nan" if math.isnan(value) else repr(value)
+    return str(value)
+
+
+class RunLogger:
+    """Writes the run's metrics and finished games; ``resume_step`` trims rows past it."""
+
+    def __init__(
+        self,
+        run_dir: Path,
+        *,
+        config: dict[str, Any],
+        run_name: str,
+        track: bool = False,
+        tensorboard: bool = True,
+        resume_step: int | None = None,
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.metrics_path = self.run_dir / "metrics.csv"
+        self.episodes_path = self.run_dir / "episodes.csv"
+        if resume_step is not None:
+            _keep_rows_until(self.metrics_path, METRIC_COLUMNS, resume_step)
+            _keep_rows_until(self.episodes_path, EPISODE_COLUMNS, resume_step)
+        self._metrics = self._open(self.metrics_path, METRIC_COLUMNS)
+        self._episodes = self._open(self.episodes_path, EPISODE_COLUMNS)
+        self._tb = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.run_dir / "tensorboard"))
+        self._wandb = self._start_wandb(config, run_name) if track else None
+
+    @staticmethod
+    def _open(path: Path, columns: tuple[str, ...]) -> Any:
+        fresh = not path.exists() or path.stat().st_size == 0
+        f = path.open("a", newline="")
+        if fresh:
+            f.write(",".join(columns) + "\n")
+            f.flush()
+        return f
+
+    def _start_wandb(self, config: dict[str, Any], run_name: str) -> Any:
+        try:
+            import wandb
+        except ImportError:
+            print("warning: wandb is not installed; --track ignored", file=sys.stderr)
+            return None
+        mode = os.environ.get("WANDB_MODE") or (
+            "online" if _have_wandb_credentials() else "offline"
+        )
+        run_id = "".join(c if c.isalnum() else "-" for c in self.run_dir.name)[-64:]
+        for attempt in (mode, "offline"):
+            try:
+                return wandb.init(
+                    project=config.get("wandb_project", "pome"),
+                    entity=config.get("wandb_entity"),
+                    name=run_name,
+                    id=run_id,
+                    resume="allow",
+                    dir=str(self.run_dir),
+                    config=config,
+                    mode=attempt,
+                    settings=wandb.Settings(init_timeout=60, silent=True),
+                )
+            except Exception as exc:  # wandb raises its own errors and network ones
+                print(f"warning: wandb ({attempt}) failed to start: {exc}", file=sys.stderr)
+                if attempt == "offline":
+                    return None
+        return None
+
+    def log_episode(self, global_step: int, score: float, length: int) -> None:
+        self._episodes.write(f"{global_step},{_fmt(float(score))},{int(length)}\n")
+        if self._tb is not None:
+            self._tb.add_scalar("charts/episodic_return", score, global_step)
+            self._tb.add_scalar("charts/episodic_length", length, global_step)
+
+    def log_iteration(self, metrics: dict[str, Any]) -> None:
+        self._metrics.write(",".join(_fmt(metrics.get(c, float("nan"))) for c in METRIC_COLUMNS))
+        self._metrics.write("\n")
+        self._metrics.flush()
+        self._episodes.flush()
+        step = int(metrics["global_step"])
+        scalars = {
+            k: float(v)
+            for k, v in metrics.items()
+            if k not in ("global_step", "iteration") and isinstance(v, (int, float))
+            and not math.isnan(float(v))
+        }
+        if self._tb is not None:
+            for k, v in scalars.items():
+                if k not in ("charts/episodic_return", "charts/episodic_length"):
+                    self._tb.add_scalar(k, v, step)
+        if self._wandb is not None:
+            self._wandb.log({**scalars, "global_step": step}, step=step)
+
+    def close(self) -> None:
+        for f in (self._metrics, self._episodes):
+            f.close()
+        if self._tb is not None:
+            self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()

@@ -1,0 +1,122 @@
+"""``pome run``: start or resume a run, with progress, logging and clean interruption."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from pome_cli import config as config_mod
+from pome_cli.checkpoint import load_checkpoint
+from pome_cli.config import Config
+from pome_cli.errors import UserError
+from pome_cli.learner import StopFlag, Trainer, resolve_device
+from pome_cli.progress import TrainingProgress
+from pome_cli.run_dir import (
+    checkpoint_path,
+    create_run_dir,
+    default_run_dir,
+    load_run_config,
+    require_run_dir,
+)
+from pome_cli.run_logger import RunLogger
+
+
+def start_run(
+    preset: str,
+    overrides: list[str],
+    options: dict[str, Any],
+    *,
+    run_dir: Path | None = None,
+    dry_run: bool = False,
+) -> int:
+    """Resolves the config, then trains in a new run directory (or only builds, dry run)."""
+    cfg = config_mod.resolve(preset, overrides, options)
+    device = resolve_device(cfg.device)
+    trainer = Trainer(cfg, device=device)
+    if dry_run:
+        try:
+            print(config_mod.to_yaml(cfg), end="")
+            print(
+                f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
+                f"num_iterations={cfg.num_iterations}"
+            )
+            print(trainer.summary())
+        finally:
+            trainer.close()
+        return 0
+    path = Path(run_dir) if run_dir is not None else default_run_dir(
+        cfg, preset, trainer.spec.display
+    )
+    try:
+        create_run_dir(path, cfg)
+    except BaseException:
+        trainer.close()
+        raise
+    return _train(trainer, path, run_name=path.name, resume_step=None)
+
+
+def resume_run(run_dir: Path, *, device: str | None = None, track: bool = False) -> int:
+    """Continues the run in ``run_dir`` from its latest checkpoint, with its own config."""
+    path = require_run_dir(run_dir)
+    final = checkpoint_path(path, "final")
+    latest = checkpoint_path(path, "latest")
+    if final.exists():
+        state = load_checkpoint(final)
+        print(f"run {path} is already finished at step {state['global_step']:,} ({final})")
+        return 0
+    state = load_checkpoint(latest) if latest.exists() else None
+    cfg: Config = (
+        config_mod.from_dict(state["config"]) if state is not None else load_run_config(path)
+    )
+    if device is not None:
+        cfg.device = device
+    if track:
+        cfg.track = True
+    trainer = Trainer(cfg, device=resolve_device(cfg.device))
+    if state is None:
+        print(f"no checkpoint in {path} yet: starting it from the beginning", file=sys.stderr)
+        return _train(trainer, path, run_name=path.name, resume_step=0)
+    try:
+        trainer.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError) as exc:
+        trainer.close()
+        first = str(exc).splitlines()[0]
+        raise UserError(f"checkpoint {latest} does not fit its config: {first}") from None
+    print(
+        f"resuming {path} at iteration {trainer.iteration}, step {trainer.global_step:,}",
+        file=sys.stderr,
+    )
+    return _train(trainer, path, run_name=path.name, resume_step=trainer.global_step)
+
+
+def _train(trainer: Trainer, path: Path, *, run_name: str, resume_step: int | None) -> int:
+    cfg = trainer.cfg
+    logger = RunLogger(
+        path,
+        config=config_mod.to_dict(cfg),
+        run_name=run_name,
+        track=cfg.track,
+        resume_step=resume_step,
+    )
+    stop = StopFlag().install()
+    total = cfg.num_iterations * cfg.batch_size
+    try:
+        print(trainer.summary(), file=sys.stderr)
+        with TrainingProgress(total, trainer.global_step, title=trainer.spec.display) as bar:
+            result = trainer.train(path, logger, stop=stop, on_iteration=bar.update)
+    finally:
+        stop.uninstall()
+        logger.close()
+        trainer.close()
+    if result.status == "interrupted":
+        name = signal.Signals(stop.signum).name if stop.signum else "signal"
+        print(
+            f"interrupted by {name} at step {result.global_step:,}: checkpoint "
+            f"{result.checkpoint}; continue with: pome run --resume {path}",
+            file=sys.stderr,
+        )
+        return 128 + int(stop.signum or signal.SIGINT)
+    print(f"finished {result.global_step:,} steps: {result.checkpoint}", file=sys.stderr)
+    return 0

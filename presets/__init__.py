@@ -1,0 +1,1 @@
+"""The preset YAMLs of ``pome run``, installed as the package data ``pome_cli.presets``."""
