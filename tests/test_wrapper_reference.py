@@ -1,0 +1,596 @@
+"""Every field of ``info["pome"]`` against an independent float64 reference of the paper.
+
+The reference below is written from the equations of Pan et al. (AAAI 2019) in plain numpy and
+never calls :mod:`wrappers.pome_math`:
+
+* ``Q_f = r_t + γ(1 − terminated_t) V(s_{t+1})`` with ``s_{t+1}`` the TRUE next state,
+* ``Q_b = r̂(s_t, a_t) + γ(1 − terminated_t) V(T̂(s_t, a_t))``,
+* ``δ_t = Q_f − V(s_t)``, ``ε_t = |Q_b − Q_f|``, ``ε̄ = median(ε)`` over the valid samples,
+* ``bonus_t = α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``, ``δ^POME_t = δ_t + bonus_t``,
+* ``Â_t = Σ_j (γλ)^j δ^POME_{t+j}`` within an episode (a forward double loop), and
+  ``returns = Â_t + V(s_t)``.
+
+The environment is a tiny deterministic vector env whose episodes terminate and truncate at
+different steps in different envs, in all three autoreset flavours the wrapper supports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from torch import nn
+
+from wrappers import PomeVectorWrapper
+
+GAMMA = 0.9
+GAE_LAMBDA = 0.8
+ALPHA = 0.5
+NUM_STEPS = 5
+NUM_ROLLOUTS = 5
+NUM_ENVS = 3
+JUNK = 1e6
+
+MODES = ("same_step_object", "same_step_dense", "next_step")
+
+ARRAY_FIELDS = (
+    "advantages",
+    "returns",
+    "values",
+    "td_errors",
+    "pome_td_errors",
+    "model_free_targets",
+    "model_based_targets",
+    "discrepancies",
+    "bonuses",
+)
+
+# Per env: a cycle of episodes, each (length in transitions, how it ends).
+SCHEDULES: tuple[tuple[tuple[int, str], ...], ...] = (
+    ((3, "terminated"), (5, "truncated"), (2, "terminated")),
+    ((4, "truncated"), (6, "terminated"), (1, "truncated")),
+    ((7, "terminated"), (2, "truncated")),
+)
+
+
+# --------------------------------------------------------------------------- environment
+class ToyVectorEnv(VectorEnv):
+    """Deterministic vector env with a 2-d float observation and 3 discrete actions.
+
+    ``mode`` is ``"same_step_object"`` (Gymnasium-style ``final_obs`` object array plus its
+    ``_final_obs`` mask), ``"same_step_dense"`` (a dense ``final_obs`` array without a mask,
+    like ale-py's ``AtariVectorEnv``; rows of envs that did not end hold junk) or
+    ``"next_step"`` (the step after an episode end returns the reset observation, reward 0).
+    """
+
+    def __init__(
+        self,
+        mode: str,
+        schedules: tuple[tuple[tuple[int, str], ...], ...] = SCHEDULES,
+    ) -> None:
+        assert mode in MODES
+        self.mode = mode
+        self.schedules = schedules
+        self.num_envs = len(schedules)
+        self.single_observation_space = spaces.Box(-50.0, 50.0, (2,), np.float32)
+        self.single_action_space = spaces.Discrete(3)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        autoreset = AutoresetMode.NEXT_STEP if mode == "next_step" else AutoresetMode.SAME_STEP
+        self.metadata = {"autoreset_mode": autoreset}
+        self._episode = np.zeros(self.num_envs, dtype=np.int64)
+        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
+        self._state = np.zeros((self.num_envs, 2), dtype=np.float32)
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+
+    def _reset_obs(self, i: int) -> np.ndarray:
+        e = float(self._episode[i])
+        return np.array([0.3 * i - 0.2 + 0.11 * e, -0.4 + 0.17 * i + 0.05 * e], np.float32)
+
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        self._episode[:] = 0
+        self._elapsed[:] = 0
+        self._needs_reset[:] = False
+        self._state = np.stack([self._reset_obs(i) for i in range(self.num_envs)])
+        return self._state.copy(), {}
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        rewards = np.zeros(n, dtype=np.float32)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        finals: dict[int, np.ndarray] = {}
+        for i in range(n):
+            if self._needs_reset[i]:  # NEXT_STEP: this step is the reset
+                self._needs_reset[i] = False
+                self._episode[i] += 1
+                self._elapsed[i] = 0
+                self._state[i] = self._reset_obs(i)
+                continue
+            a = float(actions[i])
+            s = self._state[i].astype(np.float64)
+            rewards[i] = s[0] - 0.5 * s[1] + 0.25 * a + 0.1 * i
+            nxt = np.array(
+                [0.8 * s[0] + 0.1 * (a + 1.0) + 0.02 * i, 0.9 * s[1] - 0.15 * a + 0.3],
+                np.float32,
+            )
+            self._elapsed[i] += 1
+            cycle = self.schedules[i]
+            length, how = cycle[int(self._episode[i]) % len(cycle)]
+            if self._elapsed[i] == length:
+                terminated[i] = how == "terminated"
+                truncated[i] = how == "truncated"
+            if terminated[i] or truncated[i]:
+                if self.mode == "next_step":
+                    self._state[i] = nxt
+                    self._needs_reset[i] = True
+                else:
+                    finals[i] = nxt
+                    self._episode[i] += 1
+                    self._elapsed[i] = 0
+                    self._state[i] = self._reset_obs(i)
+            else:
+                self._state[i] = nxt
+        info: dict[str, Any] = {"elapsed": self._elapsed.copy()}
+        if finals and self.mode == "same_step_object":
+            final_obs = np.full(n, None, dtype=object)
+            mask = np.zeros(n, dtype=bool)
+            for i, o in finals.items():
+                final_obs[i] = o
+                mask[i] = True
+            info["final_obs"] = final_obs
+            info["_final_obs"] = mask
+        elif finals and self.mode == "same_step_dense":
+            dense = np.full((n, 2), JUNK, dtype=np.float32)
+            for i, o in finals.items():
+                dense[i] = o
+            info["final_obs"] = dense
+        return self._state.copy(), rewards, terminated, truncated, info
+
+
+def toy_actions(step: int, num_envs: int) -> np.ndarray:
+    """A fixed, varied action sequence."""
+    return np.array([(7 * step + 3 * i + step // 2) % 3 for i in range(num_envs)], np.int64)
+
+
+# ------------------------------------------------------------------- known V, r̂ and T̂
+W = np.array([0.7, -1.3])
+B = 0.25
+
+
+def value_np(obs: np.ndarray) -> np.ndarray:
+    """``V(s) = w·s + b + 0.2 tanh(s_0 s_1)`` in float64."""
+    obs = np.asarray(obs, dtype=np.float64)
+    return obs @ W + B + 0.2 * np.tanh(obs[..., 0] * obs[..., 1])
+
+
+class CountingValueFn:
+    """The same ``V`` in torch; counts the observations it is asked about."""
+
+    def __init__(self) -> None:
+        self.seen = 0
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        self.seen += obs.shape[0]
+        obs64 = obs.double()
+        w = torch.tensor(W, dtype=torch.float64)
+        v = obs64 @ w + B + 0.2 * torch.tanh(obs64[:, 0] * obs64[:, 1])
+        return v.float()
+
+
+def model_np(obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``T̂(s, a) = 0.5 s + a`` and ``r̂(s, a) = 0.1 Σ s − a`` in float64."""
+    obs = np.asarray(obs, dtype=np.float64)
+    a = np.asarray(actions, dtype=np.float64)
+    return obs * 0.5 + a[..., None], obs.sum(-1) * 0.1 - a
+
+
+class FixedDynamics(nn.Module):
+    """The same hand-set ``(T̂, r̂)`` as a torch module with no trainable parameters."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("scale", torch.tensor(0.5))
+
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        a = actions.to(obs.dtype)
+        return obs * self.scale + a[:, None], obs.sum(-1) * 0.1 - a
+
+
+# -------------------------------------------------------------------- the rollout record
+@dataclass
+class Rollout:
+    """What the test itself saw during one rollout, shapes ``(num_steps, num_envs, ...)``."""
+
+    obs: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    rewards: list[np.ndarray] = field(default_factory=list)
+    terminated: list[np.ndarray] = field(default_factory=list)
+    truncated: list[np.ndarray] = field(default_factory=list)
+    next_obs: list[np.ndarray] = field(default_factory=list)
+    valid: list[np.ndarray] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "obs": np.stack(self.obs).astype(np.float64),
+            "actions": np.stack(self.actions),
+            "rewards": np.stack(self.rewards).astype(np.float64),
+            "terminated": np.stack(self.terminated),
+            "truncated": np.stack(self.truncated),
+            "next_obs": np.stack(self.next_obs).astype(np.float64),
+            "valid": np.stack(self.valid),
+        }
+
+
+def make_wrapper(
+    mode: str, value_fn: CountingValueFn | None = None, **kwargs: Any
+) -> PomeVectorWrapper:
+    options: dict[str, Any] = {
+        "num_steps": NUM_STEPS,
+        "gamma": GAMMA,
+        "gae_lambda": GAE_LAMBDA,
+        "alpha": ALPHA,
+        "dynamics_model": FixedDynamics(),
+        "model_epochs": 0,
+        "seed": 0,
+    }
+    options.update(kwargs)
+    return PomeVectorWrapper(ToyVectorEnv(mode), value_fn or CountingValueFn(), **options)
+
+
+def run(
+    wrapper: PomeVectorWrapper,
+    num_rollouts: int,
+    provide: Any = None,
+) -> tuple[list[Rollout], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Runs ``num_rollouts`` rollouts; returns the test's records, the ``info["pome"]`` dicts and
+    every step's info. ``provide(obs)``, if given, is handed to ``provide_values`` each step."""
+    same_step = wrapper.autoreset_mode == AutoresetMode.SAME_STEP
+    obs, _ = wrapper.reset(seed=0)
+    prev_done = np.zeros(wrapper.num_envs, dtype=bool)
+    records: list[Rollout] = []
+    results: list[dict[str, Any]] = []
+    infos: list[dict[str, Any]] = []
+    step = 0
+    for _ in range(num_rollouts):
+        rec = Rollout()
+        for _t in range(wrapper.num_steps):
+            actions = toy_actions(step, wrapper.num_envs)
+            if provide is not None:
+                wrapper.provide_values(provide(obs))
+            next_obs, rewards, terminated, truncated, info = wrapper.step(actions)
+            done = terminated | truncated
+            true_next = np.array(next_obs, dtype=np.float64, copy=True)
+            if same_step:
+                for i in np.flatnonzero(done):
+                    true_next[i] = info["final_obs"][i]
+                rec.valid.append(np.ones(wrapper.num_envs, dtype=bool))
+            else:
+                rec.valid.append(~prev_done)
+            rec.obs.append(np.asarray(obs))
+            rec.actions.append(actions)
+            rec.rewards.append(np.asarray(rewards))
+            rec.terminated.append(np.asarray(terminated))
+            rec.truncated.append(np.asarray(truncated))
+            rec.next_obs.append(true_next)
+            prev_done = done
+            obs = next_obs
+            infos.append(info)
+            step += 1
+        records.append(rec)
+        results.append(infos[-1]["pome"])
+    return records, results, infos
+
+
+# ------------------------------------------------------------------------- the reference
+def reference(
+    rec: Rollout, gamma: float = GAMMA, gae_lambda: float = GAE_LAMBDA, alpha: float = ALPHA
+) -> dict[str, Any]:
+    """The paper's quantities for one rollout, in float64, straight from the equations."""
+    d = rec.arrays()
+    obs, actions, rewards = d["obs"], d["actions"], d["rewards"]
+    terminated, truncated, valid = d["terminated"], d["truncated"], d["valid"]
+    k, n = rewards.shape
+    not_terminal = 1.0 - terminated.astype(np.float64)
+
+    values = value_np(obs)
+    q_f = rewards + gamma * not_terminal * value_np(d["next_obs"])
+    pred_next, pred_reward = model_np(obs, actions)
+    q_b = pred_reward + gamma * not_terminal * value_np(pred_next)
+    delta = q_f - values
+    eps = np.abs(q_b - q_f)
+    median = float(np.median(eps[valid]))
+    bound = np.abs(delta)
+    bonus = alpha * np.clip(eps - median, -bound, bound)
+    delta_pome = delta + bonus
+
+    advantages = np.zeros((k, n))
+    for t in range(k):
+        for i in range(n):
+            if not valid[t, i]:
+                continue
+            total = 0.0
+            for j in range(k - t):
+                total += (gamma * gae_lambda) ** j * delta_pome[t + j, i]
+                if terminated[t + j, i] or truncated[t + j, i]:
+                    break
+            advantages[t, i] = total
+
+    transition_err = ((pred_next - d["next_obs"]) ** 2).mean(axis=-1)
+    reward_err = (pred_reward - rewards) ** 2
+    return {
+        "advantages": advantages,
+        "returns": advantages + values,
+        "values": values,
+        "td_errors": delta,
+        "pome_td_errors": delta_pome,
+        "model_free_targets": q_f,
+        "model_based_targets": q_b,
+        "discrepancies": eps,
+        "bonuses": bonus,
+        "valid": valid,
+        "discrepancy_median": median,
+        "alpha": alpha,
+        "model_loss": float(transition_err[valid].mean()),
+        "reward_model_loss": float(reward_err[valid].mean()),
+    }
+
+
+def assert_matches_reference(result: dict[str, Any], ref: dict[str, Any]) -> None:
+    valid = ref["valid"]
+    np.testing.assert_array_equal(result["valid"], valid)
+    assert result["valid"].dtype == np.bool_
+    for name in ARRAY_FIELDS:
+        got = result[name]
+        assert got.dtype == np.float32, name
+        assert got.shape == (NUM_STEPS, NUM_ENVS), name
+        assert np.isfinite(got).all(), name
+        np.testing.assert_allclose(got[valid], ref[name][valid], rtol=1e-5, atol=1e-5, err_msg=name)
+    invalid = ~valid
+    # An invalid sample (the reset step of NEXT_STEP) carries no advantage and no bonus, and
+    # its return is its value.
+    np.testing.assert_array_equal(result["advantages"][invalid], 0.0)
+    np.testing.assert_array_equal(result["pome_td_errors"][invalid], 0.0)
+    np.testing.assert_array_equal(result["bonuses"][invalid], 0.0)
+    np.testing.assert_allclose(result["values"], ref["values"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(result["returns"][invalid], ref["values"][invalid], atol=1e-5)
+    for name in ("discrepancy_median", "alpha", "model_loss", "reward_model_loss"):
+        assert isinstance(result[name], float), name
+        np.testing.assert_allclose(result[name], ref[name], rtol=1e-5, atol=1e-5, err_msg=name)
+    assert np.isnan(result["model_train_loss"])  # frozen model: no training
+
+
+# ------------------------------------------------------------------------------ tests
+@pytest.mark.parametrize("mode", MODES)
+def test_every_field_matches_the_paper(mode: str) -> None:
+    wrapper = make_wrapper(mode)
+    records, results, _ = run(wrapper, NUM_ROLLOUTS)
+    for rec, result in zip(records, results, strict=True):
+        assert_matches_reference(result, reference(rec))
+    wrapper.close()
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_scenario_covers_every_case(mode: str) -> None:
+    """The rollouts hold what the reference test is meant to exercise."""
+    records, results, _ = run(make_wrapper(mode), NUM_ROLLOUTS)
+    arrays = [rec.arrays() for rec in records]
+    terminated = np.stack([a["terminated"] for a in arrays])  # (rollouts, k, n)
+    truncated = np.stack([a["truncated"] for a in arrays])
+    valid = np.stack([a["valid"] for a in arrays])
+    # Episodes terminate and truncate inside rollouts, at different steps in different envs.
+    assert terminated[:, :-1].any() and truncated[:, :-1].any()
+    assert len({tuple(np.flatnonzero(terminated[..., i].ravel())) for i in range(3)}) == 3
+    # Some episode ends on the last step of a rollout, so state crosses the boundary.
+    assert (terminated[:, -1] | truncated[:, -1])[:-1].any()
+    if mode == "next_step":
+        assert (~valid).any()
+        assert (~valid[1:, 0]).any()  # step 0 of a later rollout is the reset step
+    else:
+        assert valid.all()
+    # The truncated final observation is not the reset observation, and V tells them apart.
+    reset_offset = 2 if mode == "next_step" else 1  # where the reset observation shows
+    checked = 0
+    for a in arrays:
+        for t, i in zip(*np.nonzero(a["truncated"]), strict=True):
+            if t + reset_offset < NUM_STEPS:
+                reset_obs = a["obs"][t + reset_offset, i]
+                assert abs(value_np(a["next_obs"][t, i]) - value_np(reset_obs)) > 0.05
+                checked += 1
+    assert checked > 0
+    # Clipping is active for some samples and inactive for others.
+    clipped = unclipped = False
+    for rec, result in zip(records, results, strict=True):
+        ref = reference(rec)
+        centred = ref["discrepancies"] - ref["discrepancy_median"]
+        over = np.abs(centred) > np.abs(ref["td_errors"])
+        clipped |= bool(over[ref["valid"]].any())
+        unclipped |= bool((~over)[ref["valid"]].any())
+        assert np.abs(result["bonuses"]).max() > 1e-3
+    assert clipped and unclipped
+
+
+def test_dense_final_obs_junk_rows_are_ignored() -> None:
+    """With ale-py-style dense ``final_obs`` the wrapper reads only the rows of ended envs."""
+    _, results_dense, infos = run(make_wrapper("same_step_dense"), NUM_ROLLOUTS)
+    _, results_object, _ = run(make_wrapper("same_step_object"), NUM_ROLLOUTS)
+    assert any("final_obs" in info and (info["final_obs"] == JUNK).any() for info in infos)
+    for dense, obj in zip(results_dense, results_object, strict=True):
+        for name in ARRAY_FIELDS:
+            np.testing.assert_allclose(dense[name], obj[name], rtol=1e-5, atol=1e-5)
+            assert np.abs(dense[name]).max() < 1e3
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_info_key_only_on_the_last_step_of_a_rollout(mode: str) -> None:
+    wrapper = make_wrapper(mode)
+    _, _, infos = run(wrapper, 3)
+    for step, info in enumerate(infos):
+        if (step + 1) % NUM_STEPS == 0:
+            assert isinstance(info["pome"], dict)
+            mask = info["_pome"]
+            assert mask.dtype == np.bool_ and mask.shape == (NUM_ENVS,) and mask.all()
+            assert set(ARRAY_FIELDS) | {"valid"} <= set(info["pome"])
+        else:
+            assert "pome" not in info and "_pome" not in info
+        assert "elapsed" in info  # the env's own info passes through
+    assert wrapper.rollout_step == 0
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_rollout_step_counts_within_a_rollout(mode: str) -> None:
+    wrapper = make_wrapper(mode)
+    wrapper.reset()
+    for t in range(1, 2 * NUM_STEPS + 1):
+        wrapper.step(toy_actions(t, NUM_ENVS))
+        assert wrapper.rollout_step == t % NUM_STEPS
+
+
+def test_next_step_done_on_last_step_invalidates_step_zero_of_next_rollout() -> None:
+    # Env 0 ends an episode on every 5th transition: t = 4 of rollout 0 is its end, so
+    # t = 0 of rollout 1 is the reset step.
+    schedules = (((5, "terminated"),), ((50, "truncated"),))
+    env = ToyVectorEnv("next_step", schedules=schedules)
+    wrapper = PomeVectorWrapper(
+        env,
+        CountingValueFn(),
+        num_steps=NUM_STEPS,
+        gamma=GAMMA,
+        gae_lambda=GAE_LAMBDA,
+        alpha=ALPHA,
+        dynamics_model=FixedDynamics(),
+        model_epochs=0,
+    )
+    wrapper.reset()
+    results, rewards = [], []
+    for step in range(2 * NUM_STEPS):
+        _, reward, terminated, _, info = wrapper.step(toy_actions(step, 2))
+        rewards.append(reward)
+        assert terminated[0] == (step == NUM_STEPS - 1)
+        if "pome" in info:
+            results.append(info["pome"])
+    first, second = results
+    assert first["valid"].all()
+    assert not second["valid"][0, 0] and second["valid"][1:, 0].all()
+    assert second["valid"][:, 1].all()
+    assert second["advantages"][0, 0] == 0.0
+    assert second["returns"][0, 0] == second["values"][0, 0]
+    # The terminal step of rollout 0 has no bootstrap (Q_f = r) and its advantage is δ alone.
+    assert rewards[NUM_STEPS - 1][0] != 0.0
+    np.testing.assert_allclose(first["model_free_targets"][-1, 0], rewards[NUM_STEPS - 1][0])
+    np.testing.assert_allclose(first["advantages"][-1, 0], first["pome_td_errors"][-1, 0])
+
+
+def test_model_losses_use_the_true_next_state() -> None:
+    """``model_loss``/``reward_model_loss`` are zero for a model that knows the env exactly."""
+
+    class ExactModel(nn.Module):
+        def forward(
+            self, obs: torch.Tensor, actions: torch.Tensor
+        ) -> tuple[torch.Tensor, torch.Tensor]:
+            a = actions.to(torch.float64)
+            s = obs.to(torch.float64)
+            i = torch.arange(obs.shape[0]) % NUM_ENVS  # batches are (t, env) row-major
+            nxt = torch.stack(
+                [0.8 * s[:, 0] + 0.1 * (a + 1.0) + 0.02 * i, 0.9 * s[:, 1] - 0.15 * a + 0.3], 1
+            )
+            reward = s[:, 0] - 0.5 * s[:, 1] + 0.25 * a + 0.1 * i
+            return nxt.float(), reward.float()
+
+    for mode in MODES:
+        wrapper = make_wrapper(mode, dynamics_model=ExactModel())
+        _, results, _ = run(wrapper, 3)
+        for result in results:
+            assert result["model_loss"] < 1e-10
+            assert result["reward_model_loss"] < 1e-10
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_provide_values_matches_computed_values(mode: str) -> None:
+    plain_fn, provided_fn = CountingValueFn(), CountingValueFn()
+    _, plain, _ = run(make_wrapper(mode, plain_fn), 3)
+
+    def provide(obs: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(value_np(obs)).float()
+
+    _, provided, _ = run(make_wrapper(mode, provided_fn), 3, provide=provide)
+    for a, b in zip(plain, provided, strict=True):
+        for name in (*ARRAY_FIELDS, "discrepancy_median", "model_loss", "reward_model_loss"):
+            np.testing.assert_allclose(a[name], b[name], rtol=1e-5, atol=1e-5, err_msg=name)
+        np.testing.assert_array_equal(a["valid"], b["valid"])
+    # The wrapper skipped V(s_t) for the k·n provided observations of each rollout.
+    assert plain_fn.seen - provided_fn.seen == 3 * NUM_STEPS * NUM_ENVS
+
+
+def test_provided_values_are_the_ones_used() -> None:
+    """The numbers handed over replace ``value_fn``'s, also as numpy arrays."""
+    _, results, _ = run(
+        make_wrapper("same_step_object"), 2, provide=lambda obs: value_np(obs) + 1.0
+    )
+    records, plain, _ = run(make_wrapper("same_step_object"), 2)
+    for rec, result, base in zip(records, results, plain, strict=True):
+        ref = reference(rec)
+        np.testing.assert_allclose(result["values"], ref["values"] + 1.0, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(
+            result["returns"] - result["advantages"], ref["values"] + 1.0, rtol=1e-5, atol=1e-5
+        )
+        # On the last step the bootstrap V(s_k) is the wrapper's own: δ drops by exactly 1.
+        np.testing.assert_allclose(
+            result["td_errors"][-1], base["td_errors"][-1] - 1.0, rtol=1e-5, atol=1e-5
+        )
+
+
+def test_provide_values_rejects_a_wrong_shape() -> None:
+    wrapper = make_wrapper("same_step_object")
+    wrapper.reset()
+    with pytest.raises(ValueError, match="values"):
+        wrapper.provide_values(np.zeros(NUM_ENVS + 1))
+
+
+def test_reset_starts_a_new_rollout() -> None:
+    """A reset in the middle of a rollout discards it: the next one is a full, fresh rollout."""
+    wrapper = make_wrapper("same_step_object")
+    wrapper.reset()
+    for step in range(2):
+        wrapper.step(toy_actions(step, NUM_ENVS))
+    records, results, _ = run(wrapper, 1)  # run() resets first
+    assert_matches_reference(results[0], reference(records[0]))
+
+
+def test_alpha_change_between_rollouts_is_used() -> None:
+    wrapper = make_wrapper("same_step_object")
+    obs, _ = wrapper.reset()
+    step = 0
+    for alpha in (ALPHA, 0.0, 0.3):
+        wrapper.alpha = alpha
+        rec = Rollout()
+        for _ in range(NUM_STEPS):
+            actions = toy_actions(step, NUM_ENVS)
+            next_obs, rewards, terminated, truncated, info = wrapper.step(actions)
+            true_next = np.array(next_obs, dtype=np.float64, copy=True)
+            for i in np.flatnonzero(terminated | truncated):
+                true_next[i] = info["final_obs"][i]
+            rec.obs.append(obs)
+            rec.actions.append(actions)
+            rec.rewards.append(rewards)
+            rec.terminated.append(terminated)
+            rec.truncated.append(truncated)
+            rec.next_obs.append(true_next)
+            rec.valid.append(np.ones(NUM_ENVS, dtype=bool))
+            obs = next_obs
+            step += 1
+        ref = reference(rec, alpha=alpha)
+        assert info["pome"]["alpha"] == alpha
+        assert_matches_reference(info["pome"], ref)

@@ -1,0 +1,277 @@
+"""Default dynamics models ``(r̂, T̂)`` for POME, built from the observation space.
+
+Every model here is a ``torch.nn.Module`` whose ``forward(obs, actions)`` takes observations
+as a float tensor in the observation's own units (0..255 for uint8 frames, 0/1 for boolean
+grids) and returns ``(next_obs_pred, reward_pred)``: ``T̂(s_t, a_t)`` in the same units and
+layout as the observations, and ``r̂(s_t, a_t)`` of shape ``(B,)``.
+
+The paper ("Implementation Details") fits the transition of Atari frames with "a
+convolutional neural network with one hidden layer": frames scaled to ``[0, 1]``, the one-hot
+action concatenated to them as input planes, a sigmoid output, and a squared error against
+the scaled next frames. :class:`FrameDynamicsModel` is that network; :class:`GridDynamicsModel`
+is the same idea for MinAtar's ``10×10×C`` boolean grids and :class:`VectorDynamicsModel` a
+small MLP for flat vector observations such as CartPole.
+
+:func:`build_dynamics_model` picks one for a pair of spaces and raises ``ValueError`` for
+spaces none of them handles: pass a ``dynamics_model`` of your own then.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium import spaces
+from torch import nn
+
+__all__ = [
+    "FrameDynamicsModel",
+    "GridDynamicsModel",
+    "VectorDynamicsModel",
+    "build_dynamics_model",
+    "observation_scale",
+]
+
+
+def observation_scale(space: spaces.Space) -> float:
+    """The factor that maps observations to ``[0, 1]`` for the transition loss ``L_T``.
+
+    255 for ``uint8`` image spaces (the paper scales frames to ``[0, 1]``), 1 otherwise.
+    """
+    if isinstance(space, spaces.Box) and space.dtype == np.uint8:
+        return 255.0
+    return 1.0
+
+
+class FrameDynamicsModel(nn.Module):
+    """One-hidden-layer convolutional transition model for stacked frames ``(C, H, W)``.
+
+    Architecture (``H = W = 84``, ``C = 4`` for Atari):
+
+    * input: the frames scaled to ``[0, 1]`` with the one-hot action concatenated as ``A``
+      constant planes, ``(C + A, H, W)``;
+    * hidden layer: ``Conv2d(C + A, hidden_channels, 8, stride 4)`` + ReLU, ``(64, 20, 20)``;
+    * frame head: ``ConvTranspose2d(hidden_channels, K, 8, stride 4)`` + sigmoid, back to
+      ``(K, H, W)``;
+    * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer.
+
+    ``predict="newest"`` (the default) sets ``K = 1``: the model predicts only the newest
+    frame of ``s_{t+1}`` and copies the ``C − 1`` frames that ``s_t`` already holds through
+    (frame stacking shifts them by one), so its error is all on what is unknown and the frame
+    head is ``C`` times cheaper. ``predict="all"`` predicts all ``C`` frames, as a literal
+    reading of the paper would. Both return the same layout, ``(B, C, H, W)``.
+
+    The hidden convolution has no padding, so a constant action plane contributes the same
+    amount at every output position: the sum of its kernel. We add that sum as an
+    action-dependent bias instead of materialising ``A`` planes of ``H × W`` floats; this is
+    the same function as the concatenation (a test checks it) at a fraction of the memory.
+    """
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, int, int],
+        num_actions: int,
+        *,
+        hidden_channels: int = 64,
+        predict: str = "newest",
+        kernel_size: int = 8,
+        stride: int = 4,
+    ) -> None:
+        super().__init__()
+        if predict not in ("newest", "all"):
+            raise ValueError(f"predict must be 'newest' or 'all', got {predict!r}")
+        channels, height, width = obs_shape
+        if height < kernel_size or width < kernel_size:
+            raise ValueError(
+                f"frames of {height}x{width} are smaller than the {kernel_size}x{kernel_size} "
+                "kernel of the default frame model; pass a dynamics_model"
+            )
+        self.obs_shape = tuple(obs_shape)
+        self.num_actions = num_actions
+        self.predict = predict
+        self.input_channels = channels + num_actions
+        self.hidden = nn.Conv2d(self.input_channels, hidden_channels, kernel_size, stride)
+        hidden_h = (height - kernel_size) // stride + 1
+        hidden_w = (width - kernel_size) // stride + 1
+        out_pad = (
+            height - ((hidden_h - 1) * stride + kernel_size),
+            width - ((hidden_w - 1) * stride + kernel_size),
+        )
+        out_channels = 1 if predict == "newest" else channels
+        self.frame_head = nn.ConvTranspose2d(
+            hidden_channels, out_channels, kernel_size, stride, output_padding=out_pad
+        )
+        self.reward_head = nn.Linear(hidden_channels * hidden_h * hidden_w, 1)
+
+    def hidden_features(self, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """ReLU(conv([frames/255, one_hot(a) planes])), computed without the planes."""
+        channels = self.obs_shape[0]
+        weight = self.hidden.weight
+        x = frames / 255.0
+        h = F.conv2d(x, weight[:, :channels], self.hidden.bias, self.hidden.stride)
+        action_bias = weight[:, channels:].sum(dim=(2, 3))  # (hidden, A)
+        h = h + action_bias.t()[actions.long()][:, :, None, None]
+        return F.relu(h)
+
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.hidden_features(obs, actions)
+        frames = torch.sigmoid(self.frame_head(h)) * 255.0
+        if self.predict == "newest":
+            frames = torch.cat([obs[:, 1:], frames], dim=1)
+        reward = self.reward_head(h.flatten(1)).squeeze(-1)
+        return frames, reward
+
+
+class GridDynamicsModel(nn.Module):
+    """One-hidden-layer convolutional transition model for small ``(H, W, C)`` grids.
+
+    MinAtar's observations are ``10×10×C`` boolean grids, channels last. The model permutes
+    them to ``(C, H, W)``, concatenates the one-hot action as ``A`` constant planes, applies
+    ``Conv2d(C + A, hidden_channels, 3, padding 1)`` + ReLU (the hidden layer), and predicts
+    every cell of ``s_{t+1}`` with ``Conv2d(hidden_channels, C, 3, padding 1)`` + sigmoid; the
+    reward head is ``Linear(hidden_channels·H·W, 1)``. Unlike frame stacks, no part of the next
+    grid is known, so all of it is predicted. Output layout: ``(B, H, W, C)`` in ``[0, 1]``.
+    """
+
+    def __init__(
+        self, obs_shape: tuple[int, int, int], num_actions: int, *, hidden_channels: int = 64
+    ) -> None:
+        super().__init__()
+        height, width, channels = obs_shape
+        self.obs_shape = tuple(obs_shape)
+        self.num_actions = num_actions
+        self.hidden = nn.Conv2d(channels + num_actions, hidden_channels, 3, padding=1)
+        self.grid_head = nn.Conv2d(hidden_channels, channels, 3, padding=1)
+        self.reward_head = nn.Linear(hidden_channels * height * width, 1)
+
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        x = obs.permute(0, 3, 1, 2)
+        batch, _, height, width = x.shape
+        planes = F.one_hot(actions.long(), self.num_actions).to(x.dtype)
+        planes = planes[:, :, None, None].expand(batch, self.num_actions, height, width)
+        h = F.relu(self.hidden(torch.cat([x, planes], dim=1)))
+        grid = torch.sigmoid(self.grid_head(h)).permute(0, 2, 3, 1)
+        reward = self.reward_head(h.flatten(1)).squeeze(-1)
+        return grid, reward
+
+
+class VectorDynamicsModel(nn.Module):
+    """A small MLP transition model for flat vector observations.
+
+    Input: ``[s_t, one_hot(a_t)]`` (or the raw action vector for ``Box`` actions); two hidden
+    layers of ``hidden_size`` with tanh; heads for the change ``s_{t+1} − s_t`` (the model
+    predicts the change, which is small and centred, and adds ``s_t`` back) and for ``r̂``.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        *,
+        discrete_actions: bool,
+        hidden_size: int = 64,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.action_dim = action_dim
+        self.discrete_actions = discrete_actions
+        self.body = nn.Sequential(
+            nn.Linear(obs_dim + action_dim, hidden_size),
+            nn.Tanh(),
+            nn.Linear(hidden_size, hidden_size),
+            nn.Tanh(),
+        )
+        self.delta_head = nn.Linear(hidden_size, obs_dim)
+        self.reward_head = nn.Linear(hidden_size, 1)
+
+    def forward(
+        self, obs: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.discrete_actions:
+            a = F.one_hot(actions.long(), self.action_dim).to(obs.dtype)
+        else:
+            a = actions.to(obs.dtype).reshape(obs.shape[0], -1)
+        h = self.body(torch.cat([obs, a], dim=-1))
+        return obs + self.delta_head(h), self.reward_head(h).squeeze(-1)
+
+
+def _is_channels_first_image(space: spaces.Box) -> bool:
+    shape = space.shape
+    return (
+        space.dtype == np.uint8
+        and len(shape) == 3
+        and shape[0] <= 16
+        and shape[1] >= 8
+        and shape[2] >= 8
+    )
+
+
+def _is_small_grid(space: spaces.Box) -> bool:
+    shape = space.shape
+    binary = space.dtype == np.bool_ or (
+        np.all(space.low == 0) and np.all(space.high == 1)
+    )
+    return len(shape) == 3 and binary and shape[0] <= 32 and shape[1] <= 32
+
+
+def build_dynamics_model(
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    *,
+    frame_prediction: str = "newest",
+) -> nn.Module:
+    """The default ``(r̂, T̂)`` model for one env's observation and action spaces.
+
+    * ``(C, H, W)`` uint8 frames with a ``Discrete`` action: :class:`FrameDynamicsModel`;
+    * ``(H, W, C)`` binary grids with a ``Discrete`` action: :class:`GridDynamicsModel`;
+    * 1-d ``Box`` observations with ``Discrete`` or 1-d ``Box`` actions:
+      :class:`VectorDynamicsModel`.
+
+    Raises:
+        ValueError: the spaces are none of these; pass ``dynamics_model=`` instead.
+    """
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(
+            f"the default dynamics model needs a Box observation space, got "
+            f"{observation_space}; pass a dynamics_model"
+        )
+    discrete = isinstance(action_space, spaces.Discrete)
+    if len(observation_space.shape) == 1:
+        if discrete:
+            return VectorDynamicsModel(
+                observation_space.shape[0], int(action_space.n), discrete_actions=True
+            )
+        if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1:
+            return VectorDynamicsModel(
+                observation_space.shape[0], action_space.shape[0], discrete_actions=False
+            )
+        raise ValueError(
+            f"the default dynamics model cannot handle the action space {action_space}; "
+            "pass a dynamics_model"
+        )
+    if not discrete:
+        raise ValueError(
+            f"the default image and grid dynamics models need a Discrete action space, got "
+            f"{action_space}; pass a dynamics_model"
+        )
+    if _is_channels_first_image(observation_space):
+        return FrameDynamicsModel(
+            observation_space.shape, int(action_space.n), predict=frame_prediction
+        )
+    if _is_small_grid(observation_space):
+        return GridDynamicsModel(observation_space.shape, int(action_space.n))
+    raise ValueError(
+        f"the default dynamics model cannot handle observations of shape "
+        f"{observation_space.shape} and dtype {observation_space.dtype}; pass a dynamics_model"
+    )
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters of ``module``."""
+    return sum(math.prod(p.shape) for p in module.parameters() if p.requires_grad)
