@@ -330,7 +330,7 @@ class Trainer:
                 "pome/bonus_mean": float(rollout["bonuses"][valid].mean()),
                 "pome/bonus_abs_mean": float(np.abs(rollout["bonuses"][valid]).mean()),
                 "pome/discrepancy_median": rollout["discrepancy_median"],
-                "pome/alpha": rollout["alpha"],
+                "pome/alpha": rollout["alpha"] if cfg.pome.target == "pome" else float("nan"),
                 "pome/model_loss": rollout["model_loss"],
                 "pome/reward_model_loss": rollout["reward_model_loss"],
                 "pome/model_train_loss": rollout["model_train_loss"],
@@ -459,7 +459,7 @@ class Trainer:
             "losses/approx_kl": float(approx_kl),
             "losses/clipfrac": float(np.mean(clipfracs)) if clipfracs else 0.0,
             "losses/explained_variance": explained_variance(y_pred, y_true),
-            "losses/kl_penalty": float(kl),
+            "losses/kl_penalty": float(kl.detach()),
         }
 
     def close(self) -> None:

@@ -22,6 +22,10 @@ def _fmt_score(x: float) -> str:
     return "—" if x is None or math.isnan(x) else f"{x:,.1f}"
 
 
+def _fmt_alpha(x: float) -> str:
+    return "—" if x is None or math.isnan(x) else f"{x:.3f}"
+
+
 class TrainingProgress:
     """Steps done/total, SPS, recent mean score, α and ETA, updated once per iteration."""
 
@@ -71,7 +75,7 @@ class TrainingProgress:
                 completed=step,
                 sps=f"{sps:,.0f}",
                 score=_fmt_score(score),
-                alpha=f"{alpha:.3f}",
+                alpha=_fmt_alpha(alpha),
             )
             return
         now = time.monotonic()
@@ -80,7 +84,7 @@ class TrainingProgress:
             eta = (self.total - step) / sps if sps and sps > 0 else float("nan")
             print(
                 f"[{self.title}] step {step:,}/{self.total:,} | {sps:,.0f} SPS | "
-                f"score {_fmt_score(score)} | α {alpha:.3f} | ETA {eta:,.0f}s",
+                f"score {_fmt_score(score)} | α {_fmt_alpha(alpha)} | ETA {eta:,.0f}s",
                 file=sys.stderr,
                 flush=True,
             )

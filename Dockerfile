@@ -1,0 +1,27 @@
+# pome in a container, with `pome` as the entrypoint.
+#
+#   docker build -t pome .                                  # CPU torch
+#   docker build -t pome:cuda --build-arg TORCH=cu128 .     # CUDA 12.8 torch
+#   docker run --rm -v "$PWD/runs:/work/runs" pome run --preset atari-nondecay --env Seaquest
+#   docker run --rm --gpus all -v "$PWD/runs:/work/runs" pome:cuda run --preset atari-nondecay --env Seaquest
+FROM python:3.11-slim
+
+# Which torch build: "cpu", or a CUDA tag of the PyTorch wheel index such as "cu128".
+ARG TORCH=cpu
+
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONUNBUFFERED=1
+
+WORKDIR /opt/pome
+RUN pip install --index-url "https://download.pytorch.org/whl/${TORCH}" torch
+
+COPY pyproject.toml README.md ./
+COPY wrappers ./wrappers
+COPY pome_cli ./pome_cli
+COPY presets ./presets
+RUN pip install ".[minatar]"
+
+WORKDIR /work
+ENTRYPOINT ["pome"]
+CMD ["--help"]

@@ -1,0 +1,98 @@
+"""The config schema, presets, overrides, and presets in a non-editable install."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from pome_cli import config as C
+from pome_cli.errors import UserError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_preset_resolves_and_has_a_description():
+    names = C.preset_names()
+    assert len(names) == 8
+    for name in names:
+        cfg = C.resolve(name)
+        assert cfg.description
+        assert cfg.batch_size == cfg.env.num_envs * cfg.ppo.num_steps
+
+
+def test_paper_presets_share_everything_but_the_pome_settings():
+    ppo = C.to_dict(C.resolve("atari-ppo"))
+    for name in ("atari-decay", "atari-nondecay", "atari-model-based"):
+        other = C.to_dict(C.resolve(name))
+        for group in ("env", "ppo"):
+            assert other[group] == ppo[group], (name, group)
+    assert C.resolve("atari-decay").pome.alpha_schedule == "linear"
+    assert C.resolve("atari-nondecay").pome.alpha_schedule == "constant"
+    assert C.resolve("atari-model-based").pome.target == "model_based"
+    assert C.resolve("atari-ppo").pome.target == "model_free"
+    minatar_ppo, minatar_pome = (C.to_dict(C.resolve(n)) for n in ("minatar-ppo", "minatar-pome"))
+    assert {k: v for k, v in minatar_ppo.items() if k not in ("pome", "description")} == {
+        k: v for k, v in minatar_pome.items() if k not in ("pome", "description")}
+
+
+def test_resolution_order_and_derived_sizes():
+    cfg = C.resolve("atari-nondecay", ["ppo.num_steps=64", "env.num_envs=4"],
+                    {"seed": 9, "env.id": "Pong", "ppo.num_steps": 32})
+    assert cfg.seed == 9 and cfg.env.id == "Pong"
+    assert cfg.ppo.num_steps == 64  # overrides win over options
+    assert (cfg.batch_size, cfg.minibatch_size) == (256, 64)
+    assert cfg.num_iterations == 10_000_000 // 256
+
+
+def test_round_trip_through_a_dict():
+    cfg = C.resolve("cartpole-pome", ["pome.alpha=0.05"])
+    assert C.from_dict(C.to_dict(cfg)) == cfg
+
+
+@pytest.mark.parametrize("override, message", [
+    ("ppo.lerning_rate=1", "did you mean 'ppo.learning_rate'"),
+    ("env=3", "is a group"),
+    ("ppo.num_minibatches=3", "not divisible"),
+    ("pome.target=bogus", "pome.target must be"),
+    ("ppo.total_timesteps=10", "less than one rollout"),
+    ("device=tpu", "device must be"),
+])
+def test_bad_overrides(override: str, message: str):
+    with pytest.raises(UserError, match=message.replace("(", r"\(")):
+        C.resolve("cartpole-ppo", [override])
+
+
+def test_every_field_has_a_doc():
+    docs = C.field_docs()
+    assert set(C.config_keys()) == set(docs)
+    assert all(doc.strip() for doc in docs.values())
+
+
+def test_presets_ship_in_the_wheel(tmp_path: Path):
+    """A non-editable install finds the presets and the paper's tables as package data."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+         "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0 and "No module named" in proc.stderr:
+        pytest.skip(f"cannot build a wheel here: {proc.stderr.strip()[-200:]}")
+    assert proc.returncode == 0, proc.stderr
+    (wheel,) = tmp_path.glob("pome_rl-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    for preset in C.preset_names():
+        assert f"pome_cli/presets/{preset}.yaml" in names
+    assert "pome_cli/paper_data/table1_ppo_vs_pome_decay.csv" in names
+    unpacked = tmp_path / "site"
+    zipfile.ZipFile(wheel).extractall(unpacked)
+    code = ("import pome_cli.config as C, pome_cli.envs as E; "
+            "assert C.__file__.startswith(%r), C.__file__; "
+            "print(len(C.preset_names()), len(E.paper_games()))" % str(unpacked))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(unpacked)},
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [str(len(C.preset_names())), "49"]
