@@ -38,7 +38,7 @@ def test_logged_score_is_the_raw_sum_over_all_lives():
 
     inner.step = spy
     while len(games) < 3:
-        obs, reward, terminated, truncated, info = env.step(rng.integers(0, 4, size=2))
+        obs, reward, terminated, _, info = env.step(rng.integers(0, 4, size=2))
         _, raw_r, raw_term, raw_trunc, raw_info = spy.last
         ref_sum += raw_r
         ref_len += 1

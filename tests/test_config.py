@@ -89,8 +89,8 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
     code = ("import pome_cli.config as C, pome_cli.envs as E; "
-            "assert C.__file__.startswith(%r), C.__file__; "
-            "print(len(C.preset_names()), len(E.paper_games()))" % str(unpacked))
+            f"assert C.__file__.startswith({str(unpacked)!r}), C.__file__; "
+            "print(len(C.preset_names()), len(E.paper_games()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(unpacked)},
                          timeout=120)
