@@ -46,6 +46,12 @@ class ActorCritic(nn.Module):
         self.critic = critic
         self.obs_scale = obs_scale
         self.channels_last_input = channels_last_input
+        self.memory_format = torch.contiguous_format
+
+    def use_channels_last(self) -> ActorCritic:
+        """Runs the convolutions in channels-last layout (the same function, laid out for speed)."""
+        self.memory_format = torch.channels_last
+        return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def _features(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs.float()
@@ -53,6 +59,8 @@ class ActorCritic(nn.Module):
             x = x / self.obs_scale
         if self.channels_last_input:
             x = x.permute(0, 3, 1, 2)
+        if self.memory_format is torch.channels_last and x.dim() == 4:
+            x = x.contiguous(memory_format=torch.channels_last)
         return self.trunk(x)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -178,6 +178,11 @@ def envs() -> None:
         typer.echo(f"  {name}")
 
 
+from pome_cli.cli_sweep import register as _register_sweep  # noqa: E402
+
+_register_sweep(app)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``pome`` console script."""
     args = sys.argv[1:] if argv is None else argv

@@ -138,6 +138,10 @@ class Config:
     """W&B entity (team or user)."""
     checkpoint_every: int = 25
     """Write checkpoints/latest.pt every this many iterations."""
+    precision: str = "fp32"
+    """'fp32', or 'bf16' autocast for the networks' matmuls and convolutions (losses stay fp32)."""
+    channels_last: bool = True
+    """Frame networks: channels-last memory layout (same math, faster CPU convolutions)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     pome: PomeConfig = field(default_factory=PomeConfig)
@@ -201,6 +205,7 @@ def _validate(cfg: Config) -> None:
     need(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"),
          f"device must be 'auto', 'cpu' or 'cuda', got {cfg.device!r}")
     need(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
+    need(cfg.precision in ("fp32", "bf16"), f"precision must be fp32 or bf16: {cfg.precision!r}")
 
 
 # --------------------------------------------------------------------------- schema keys

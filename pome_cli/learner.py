@@ -15,6 +15,7 @@ sets one.
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import time
 from collections import deque
@@ -127,13 +128,16 @@ class Trainer:
             torch.manual_seed(cfg.seed)
             agent = build_agent(single_obs, single_act)
         self.agent: ActorCritic = agent.to(self.device)
+        if cfg.channels_last and len(single_obs.shape) == 3:
+            self.agent.use_channels_last()
+        self.autocast_dtype = torch.bfloat16 if cfg.precision == "bf16" else None
         self.optimizer = torch.optim.Adam(
             self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
         )
         pome = cfg.pome
         self.envs = PomeVectorWrapper(
             self.raw_envs,
-            self.agent.get_value,
+            self.value_fn,
             num_steps=cfg.ppo.num_steps,
             gamma=cfg.ppo.gamma,
             gae_lambda=cfg.ppo.gae_lambda,
@@ -147,6 +151,7 @@ class Trainer:
             frame_prediction=pome.frame_prediction,
             device=self.device,
             seed=cfg.seed + 2,
+            autocast_dtype=self.autocast_dtype,
         )
         self.action_generator = torch.Generator(device=self.device)
         self.action_generator.manual_seed(cfg.seed)
@@ -154,6 +159,17 @@ class Trainer:
         self.minibatch_generator.manual_seed(cfg.seed + 1)
         self.global_step = 0
         self.iteration = 0
+
+    def autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """bf16 autocast when ``precision='bf16'``, else nothing."""
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+
+    def value_fn(self, obs: torch.Tensor) -> torch.Tensor:
+        """The critic ``V(s)`` the wrapper evaluates (float32 values)."""
+        with self.autocast():
+            return self.agent.get_value(obs).float()
 
     # ----------------------------------------------------------------------- summary
     @property
@@ -282,17 +298,25 @@ class Trainer:
 
             t_rollout = time.perf_counter()
             info: dict[str, Any] = {}
+            policy_s = step_s = 0.0
             for step in range(num_steps):
+                t0 = time.perf_counter()
                 obs_t = torch.from_numpy(next_obs).to(dev, non_blocking=True)
                 obs_buf[step] = obs_t
-                with torch.no_grad():
+                with torch.inference_mode(), self.autocast():
                     logits, value = self.agent(obs_t)
+                    logits = logits.float()
                     action, logprob = sample_actions(logits, self.action_generator)
                 actions_buf[step] = action
                 logprobs_buf[step] = logprob
                 logits_buf[step] = logits
                 self.envs.provide_values(value)
-                next_obs, _, _, _, info = self.envs.step(action.cpu().numpy())
+                actions_np = action.cpu().numpy()
+                t1 = time.perf_counter()
+                next_obs, _, _, _, info = self.envs.step(actions_np)
+                t2 = time.perf_counter()
+                policy_s += t1 - t0
+                step_s += t2 - t1
                 if "_episode" in info:
                     step_now = self.global_step + (step + 1) * num_envs
                     for i in np.flatnonzero(info["_episode"]):
@@ -335,6 +359,10 @@ class Trainer:
                 "pome/reward_model_loss": rollout["reward_model_loss"],
                 "pome/model_train_loss": rollout["model_train_loss"],
                 "time/rollout_s": rollout_s,
+                "time/env_s": step_s - rollout["advantage_time_s"] - rollout["model_train_time_s"],
+                "time/policy_s": policy_s,
+                "time/advantages_s": rollout["advantage_time_s"],
+                "time/model_train_s": rollout["model_train_time_s"],
                 "time/update_s": update_s,
                 "recent_score": float(np.mean(recent)) if recent else float("nan"),
             }
@@ -393,7 +421,9 @@ class Trainer:
         for _epoch in range(ppo.update_epochs):
             order = torch.randperm(batch, generator=self.minibatch_generator).to(dev)
             for mb_inds in order.split(cfg.minibatch_size):
-                logits, newvalue = self.agent(b_obs[mb_inds])
+                with self.autocast():
+                    logits, newvalue = self.agent(b_obs[mb_inds])
+                logits, newvalue = logits.float(), newvalue.float()
                 logp_all = torch.log_softmax(logits, dim=-1)
                 newlogprob = logp_all.gather(1, b_actions[mb_inds, None]).squeeze(1)
                 entropy = -(logp_all.exp() * logp_all).sum(-1)

@@ -41,6 +41,10 @@ METRIC_COLUMNS = (
     "pome/reward_model_loss",
     "pome/model_train_loss",
     "time/rollout_s",
+    "time/env_s",
+    "time/policy_s",
+    "time/advantages_s",
+    "time/model_train_s",
     "time/update_s",
 )
 """The columns of ``metrics.csv``, in order."""

@@ -8,7 +8,9 @@ for the equations) and trains its dynamics model on the rollout. The results arr
 
 from __future__ import annotations
 
+import contextlib
 import math
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -63,7 +65,9 @@ class PomeVectorWrapper(VectorWrapper):
     ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``bonuses``, ``valid`` (bool), and
     the scalars ``discrepancy_median`` (ε̄), ``alpha``, ``model_loss`` (L_T of the model that
     made the bonuses, on this rollout, before training on it), ``reward_model_loss`` (L_r,
-    likewise) and ``model_train_loss`` (the mean training loss of this rollout's update).
+    likewise), ``model_train_loss`` (the mean training loss of this rollout's update), and
+    the wall times ``advantage_time_s`` (value passes, model predictions and the math) and
+    ``model_train_time_s``.
     ``info["_" + info_key]`` is the per-env mask, all ``True`` on those steps; on the other
     steps the key is absent.
 
@@ -124,6 +128,8 @@ class PomeVectorWrapper(VectorWrapper):
         seed: seeds the default model's initial weights and the minibatch shuffling.
         value_batch_size: largest batch handed to ``value_fn`` and to the model at once.
         autoreset_mode: overrides ``env.metadata["autoreset_mode"]`` when the env has none.
+        autocast_dtype: run the dynamics model under ``torch.autocast`` with this dtype
+            (e.g. ``torch.bfloat16``); losses and all outputs stay float32. ``None``: fp32.
 
     Raises:
         ValueError: an argument is out of range, the target is unknown, the autoreset mode is
@@ -153,6 +159,7 @@ class PomeVectorWrapper(VectorWrapper):
         seed: int | None = None,
         value_batch_size: int = 1024,
         autoreset_mode: AutoresetMode | None = None,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         super().__init__(env)
         if not callable(value_fn):
@@ -175,6 +182,11 @@ class PomeVectorWrapper(VectorWrapper):
             raise ValueError(f"model_max_grad_norm must be > 0, got {model_max_grad_norm}")
         self.model_max_grad_norm = model_max_grad_norm
         self.value_batch_size = _check_positive_int("value_batch_size", value_batch_size)
+        if autocast_dtype not in (None, torch.bfloat16, torch.float16):
+            raise ValueError(
+                f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}"
+            )
+        self.autocast_dtype = autocast_dtype
         self.info_key = info_key
         self.device = torch.device(device)
         self.alpha = alpha
@@ -353,6 +365,11 @@ class PomeVectorWrapper(VectorWrapper):
         for i in np.flatnonzero(dones & np.asarray(mask, dtype=bool)):
             self._final_obs[(t, int(i))] = np.array(final_obs[i], copy=True)
 
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+
     def _values_of(self, obs: torch.Tensor) -> torch.Tensor:
         """``V`` of a batch of observations, in chunks of ``value_batch_size``."""
         out = []
@@ -373,7 +390,7 @@ class PomeVectorWrapper(VectorWrapper):
         """``T̂(s, a)`` and ``r̂(s, a)`` in chunks, without gradients."""
         assert self.dynamics_model is not None
         preds, rewards = [], []
-        with torch.no_grad():
+        with torch.no_grad(), self._autocast():
             for o, a in zip(
                 obs.split(self.value_batch_size), actions.split(self.value_batch_size), strict=True
             ):
@@ -383,6 +400,7 @@ class PomeVectorWrapper(VectorWrapper):
         return torch.cat(preds), torch.cat(rewards)
 
     def _finish_rollout(self) -> dict[str, Any]:
+        started = time.perf_counter()
         k, n = self.num_steps, self.num_envs
         dev = self.device
         obs = torch.from_numpy(self._obs).to(dev)
@@ -464,16 +482,19 @@ class PomeVectorWrapper(VectorWrapper):
         )
         returns = pome_math.value_targets(advantages, values)
 
+        train_started = time.perf_counter()
         model_train_loss = float("nan")
         if self.model_optimizer is not None and self.model_epochs > 0 and bool(flat_valid.any()):
             model_train_loss = self._train_model(
                 flat_obs, flat_actions, flat_next, rewards.reshape(-1), flat_valid
             )
 
+        train_time = time.perf_counter() - train_started
+
         def host(x: torch.Tensor) -> np.ndarray:
             return x.detach().to("cpu", torch.float32).numpy()
 
-        return {
+        result = {
             "advantages": host(advantages),
             "returns": host(returns),
             "values": host(values),
@@ -490,6 +511,9 @@ class PomeVectorWrapper(VectorWrapper):
             "reward_model_loss": reward_model_loss,
             "model_train_loss": model_train_loss,
         }
+        result["model_train_time_s"] = train_time
+        result["advantage_time_s"] = time.perf_counter() - started - train_time
+        return result
 
     def _transition_errors(self, pred_next: torch.Tensor, true_next: torch.Tensor) -> torch.Tensor:
         """Per-sample ``L_T``: the mean squared error of ``T̂`` on observations scaled to [0, 1]."""
@@ -513,7 +537,8 @@ class PomeVectorWrapper(VectorWrapper):
         for _ in range(self.model_epochs):
             order = indices[torch.randperm(count, generator=self._generator).to(indices.device)]
             for mb in order.split(minibatch):
-                pred_next, pred_reward = self.dynamics_model(obs[mb].float(), actions[mb])
+                with self._autocast():
+                    pred_next, pred_reward = self.dynamics_model(obs[mb].float(), actions[mb])
                 transition_loss = self._transition_errors(pred_next, next_obs[mb]).mean()
                 reward_loss = (pred_reward.reshape(-1) - rewards[mb]).pow(2).mean()
                 loss = self.model_loss_coef * (transition_loss + reward_loss)

@@ -1,0 +1,78 @@
+"""The ``pome sweep`` and ``pome report`` commands, registered on the main Typer app."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Adds ``sweep`` and ``report`` to ``app``."""
+    app.command(context_settings={"allow_interspersed_args": True})(sweep)
+    app.command()(report)
+
+
+def sweep(
+    overrides: list[str] = typer.Argument(
+        None, metavar="[KEY=VALUE]...", help="Config overrides for every run."
+    ),
+    presets: str = typer.Option(..., "--presets", help="Comma-separated presets."),
+    envs: str = typer.Option(
+        ..., "--envs", help="Comma-separated envs; 'paper49' = the paper's 49 Atari games."
+    ),
+    seeds: str = typer.Option("1,2,3", "--seeds", help="Comma-separated seeds."),
+    out: Path = typer.Option(..., "--out", help="The sweep directory."),
+    total_timesteps: int | None = typer.Option(
+        None, "--total-timesteps", help="Agent steps per run (default: each preset's)."
+    ),
+    address: str | None = typer.Option(
+        None, "--address",
+        help="Ray cluster: 'auto', HOST:PORT or ray://HOST:PORT (default: a local Ray).",
+    ),
+    cpus_per_run: float = typer.Option(1.0, "--cpus-per-run", help="CPUs of each run."),
+    gpus_per_run: float = typer.Option(0.0, "--gpus-per-run", help="GPUs of each run."),
+    max_concurrent: int | None = typer.Option(
+        None, "--max-concurrent", help="Runs in flight at most (default: what fits)."
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Print the plan and a time estimate; start nothing."
+    ),
+    sps: float | None = typer.Option(
+        None, "--sps", help="Per-run SPS for the dry run's estimate (default: measured)."
+    ),
+) -> None:
+    """Run presets × envs × seeds as Ray tasks; rerun the same command to resume."""
+    from pome_cli.sweep import SweepOptions, parse_seeds, run_sweep, split_list
+
+    opts = SweepOptions(
+        out=out, address=address, cpus_per_run=cpus_per_run, gpus_per_run=gpus_per_run,
+        max_concurrent=max_concurrent, sps=sps,
+    )
+    code = run_sweep(
+        split_list(presets, "--presets"),
+        split_list(envs, "--envs"),
+        parse_seeds(seeds),
+        total_timesteps,
+        list(overrides or []),
+        opts,
+        dry=dry_run,
+    )
+    raise typer.Exit(code)
+
+
+def report(
+    sweep_dir: Path = typer.Argument(..., metavar="DIR", help="A directory made by pome sweep."),
+    paper: str = typer.Option(
+        "auto", "--paper",
+        help="The paper's columns: table1, table2, none, or auto (those matching the presets).",
+    ),
+    out: Path | None = typer.Option(
+        None, "--out", help="Where report.md, report.csv and plots/ go (default: DIR)."
+    ),
+) -> None:
+    """Final scores over seeds, next to the paper's tables; win counts; plots."""
+    from pome_cli.report import write_report
+
+    result = write_report(sweep_dir, paper=paper, out=out)
+    typer.echo(result.text)
