@@ -1,0 +1,330 @@
+"""Training throughput of the presets, the raw env ceiling, and Stable-Baselines3's PPO as a peer.
+
+Each measurement runs in its own subprocess (its own peak memory, threads and warm-up), and
+the measurements alternate A B C A B C … so that drift of the machine's speed affects all
+alike. Reported: median agent steps per second (SPS) over the repeats, per-phase seconds per
+iteration, ratios, peak RSS (and CUDA max allocated on GPU), and the machine.
+
+    python bench/throughput.py                        # Atari (Breakout), MinAtar, CartPole
+    python bench/throughput.py --suites atari --env Pong --repeats 5 --iterations 8
+    python bench/throughput.py --device cuda --json bench.json --markdown bench.md
+    python bench/throughput.py --smoke                # seconds: checks the plumbing only
+
+SB3 runs only with the ``bench`` extra installed (``pip install "pome-rl[bench]"``); only its
+wall time is compared, with rl-zoo3's Atari settings on the same game and step count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+PHASES = ("time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
+          "time/update_s")
+"""Per-iteration phases: env stepping, rollout policy forward, the wrapper's advantage
+computation (value passes over real and predicted states, the math), dynamics-model training,
+the PPO update."""
+
+SUITES = {
+    "atari": ("atari-ppo", "atari-nondecay", "atari-model-based"),
+    "minatar": ("minatar-ppo", "minatar-pome"),
+    "cartpole": ("cartpole-ppo", "cartpole-pome"),
+}
+SUITE_ENVS = {"atari": "Breakout", "minatar": "MinAtar/Breakout-v1", "cartpole": "CartPole-v1"}
+
+
+# ----------------------------------------------------------------------------- workers
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _cuda_peak_mb() -> float | None:
+    import torch
+
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        return torch.cuda.max_memory_allocated() / 2**20
+    return None
+
+
+def worker_train(preset: str, env: str, iterations: int, warmup: int, device: str,
+                 overrides: list[str]) -> dict[str, Any]:
+    """Trains ``warmup + iterations`` iterations of a preset; times the last ``iterations``."""
+    import tempfile
+
+    from pome_cli import config as config_mod
+    from pome_cli.learner import Trainer
+    from pome_cli.run_logger import RunLogger
+
+    cfg = config_mod.resolve(preset, overrides, {"env.id": env, "device": device})
+    trainer = Trainer(cfg)
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        logger = RunLogger(Path(tmp), config={}, run_name="bench", tensorboard=False)
+        trainer.train(Path(tmp), logger, max_iterations=warmup)
+        start_step, start = trainer.global_step, time.perf_counter()
+        trainer.train(Path(tmp), logger, max_iterations=iterations,
+                      on_iteration=rows.append)
+        elapsed = time.perf_counter() - start
+        steps = trainer.global_step - start_step
+        logger.close()
+    trainer.close()
+    phases = {p: statistics.median(r[p] for r in rows) for p in PHASES}
+    return {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
+            "phases": phases, "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
+            "threads": __import__("torch").get_num_threads()}
+
+
+def worker_raw_env(preset: str, env: str, steps: int, overrides: list[str]) -> dict[str, Any]:
+    """Random actions through the learner's env stack (no policy, no wrapper)."""
+    import numpy as np
+
+    from pome_cli import config as config_mod
+    from pome_cli.envs import make_envs
+
+    cfg = config_mod.resolve(preset, overrides, {"env.id": env})
+    envs, _ = make_envs(cfg.env)
+    rng = np.random.default_rng(0)
+    n = cfg.env.num_envs
+    actions = rng.integers(0, envs.single_action_space.n, size=(steps // n + 10, n))
+    envs.reset(seed=0)
+    for a in actions[:10]:
+        envs.step(a)
+    start = time.perf_counter()
+    for a in actions[10:]:
+        envs.step(a)
+    elapsed = time.perf_counter() - start
+    envs.close()
+    done = (len(actions) - 10) * n
+    return {"sps": done / elapsed, "steps": done, "seconds": elapsed,
+            "peak_rss_mb": _peak_rss_mb()}
+
+
+def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str, Any]:
+    """SB3 PPO with rl-zoo3's Atari hyperparameters; times ``iterations`` rollout+update."""
+    try:
+        import ale_py
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.env_util import make_atari_env
+        from stable_baselines3.common.vec_env import VecFrameStack
+    except ImportError as exc:
+        return {"skipped": f"stable-baselines3 not installed ({exc.name})"}
+    from pome_cli.envs import atari_rom_id
+
+    gym.register_envs(ale_py)
+    rom = atari_rom_id(env) or env
+    game = "".join(part.capitalize() for part in rom.split("_"))
+    vec = VecFrameStack(make_atari_env(f"{game}NoFrameskip-v4", n_envs=8, seed=0), n_stack=4)
+
+    class Stamps(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.times: list[float] = []
+
+        def _on_rollout_start(self) -> None:
+            self.times.append(time.perf_counter())
+
+        def _on_step(self) -> bool:
+            return True
+
+    def linear(value: float):
+        return lambda progress: progress * value
+
+    model = PPO("CnnPolicy", vec, n_steps=128, batch_size=256, n_epochs=4,
+                learning_rate=linear(2.5e-4), clip_range=linear(0.1), ent_coef=0.01,
+                vf_coef=0.5, device=device, verbose=0, seed=0)
+    stamps = Stamps()
+    total = (warmup + iterations + 1) * 128 * 8
+    model.learn(total_timesteps=total, callback=stamps)
+    times = stamps.times[warmup:warmup + iterations + 1]
+    elapsed = times[-1] - times[0]
+    steps = (len(times) - 1) * 1024
+    return {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
+            "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
+            "threads": __import__("torch").get_num_threads()}
+
+
+# ------------------------------------------------------------------------------ driver
+def machine_info(device: str) -> dict[str, Any]:
+    import torch
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
+    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(), "gpu": gpu, "device": device,
+            "python": platform.python_version(), "platform": platform.platform()}
+
+
+def run_worker(kind: str, payload: dict[str, Any], timeout: float) -> dict[str, Any]:
+    """Runs one measurement in a fresh interpreter and returns its JSON result."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,
+           "--payload", json.dumps(payload)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        tail = (proc.stderr.strip().splitlines() or ["?"])[-1]
+        return {"error": tail}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
+
+
+def summarise(name: str, results: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in results if "sps" in r]
+    out: dict[str, Any] = {"name": name, "repeats": len(ok),
+                           "errors": [r.get("error") or r.get("skipped") for r in results
+                                      if "sps" not in r]}
+    sps = [r["sps"] for r in ok]
+    out["sps_median"] = _median(sps)
+    out["sps_min"] = min(sps) if sps else float("nan")
+    out["sps_max"] = max(sps) if sps else float("nan")
+    out["sps_all"] = sps
+    out["peak_rss_mb"] = max((r["peak_rss_mb"] for r in ok), default=float("nan"))
+    cuda = [r["cuda_peak_mb"] for r in ok if r.get("cuda_peak_mb") is not None]
+    out["cuda_peak_mb"] = max(cuda) if cuda else None
+    if ok and "phases" in ok[0]:
+        out["phases"] = {p: _median([r["phases"][p] for r in ok]) for p in PHASES}
+    return out
+
+
+def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
+    presets = SUITES[suite]
+    env = args.env if (suite == "atari" and args.env) else SUITE_ENVS[suite]
+    if suite == "minatar" and args.minatar_env:
+        env = args.minatar_env
+    overrides = list(args.override)
+    if args.smoke:
+        overrides += ["ppo.num_steps=16", "env.num_envs=2", "ppo.num_minibatches=2"]
+    iterations = 1 if args.smoke else args.iterations
+    warmup = 1 if args.smoke else args.warmup
+    names = ["raw-env", *presets] + (["sb3-ppo"] if suite == "atari" and args.sb3 else [])
+    results: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
+    for rep in range(args.repeats):
+        for name in names:
+            if name == "raw-env":
+                payload = {"preset": presets[0], "env": env, "overrides": overrides,
+                           "steps": 2048 if args.smoke else args.raw_steps}
+                res = run_worker("raw_env", payload, args.timeout)
+            elif name == "sb3-ppo":
+                payload = {"env": env, "iterations": iterations, "warmup": warmup,
+                           "device": args.device}
+                res = run_worker("sb3", payload, args.timeout)
+            else:
+                payload = {"preset": name, "env": env, "iterations": iterations,
+                           "warmup": warmup, "device": args.device, "overrides": overrides}
+                res = run_worker("train", payload, args.timeout)
+            results[name].append(res)
+            shown = f"{res['sps']:,.0f} SPS" if "sps" in res else res
+            print(f"[{suite} rep {rep + 1}/{args.repeats}] {name}: {shown}", file=sys.stderr,
+                  flush=True)
+    rows = {name: summarise(name, res) for name, res in results.items()}
+    base = rows[presets[0]]["sps_median"]
+    ratios = {f"{p}/{presets[0]}": rows[p]["sps_median"] / base for p in presets[1:]}
+    ratios[f"{presets[0]}/raw-env"] = base / rows["raw-env"]["sps_median"]
+    if "sb3-ppo" in rows and rows["sb3-ppo"]["repeats"]:
+        ratios[f"{presets[0]}/sb3-ppo"] = base / rows["sb3-ppo"]["sps_median"]
+    return {"suite": suite, "env": env, "iterations": iterations, "warmup": warmup,
+            "overrides": overrides, "rows": rows, "ratios": ratios}
+
+
+def markdown(report: dict[str, Any]) -> str:
+    m = report["machine"]
+    lines = [f"Machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']} "
+             f"({m['torch_threads']} threads), device {m['device']}"
+             + (f", GPU {m['gpu']}" if m["gpu"] else ""), ""]
+    for suite in report["suites"]:
+        lines += [f"### {suite['suite']}: {suite['env']} ({suite['iterations']} timed "
+                  f"iterations after {suite['warmup']} warm-up, "
+                  f"{report['repeats']} repeats alternated)", "",
+                  "| run | SPS median | min–max | env s/it | policy s/it | advantages s/it "
+                  "| model train s/it | PPO update s/it | peak RSS MB |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for name, row in suite["rows"].items():
+            ph = row.get("phases") or {}
+            cells = [f"{ph[p]:.3f}" if p in ph else "—" for p in PHASES]
+            if not row["repeats"]:
+                lines.append(f"| {name} | — | {'; '.join(map(str, row['errors']))} |"
+                             + " |" * 7)
+                continue
+            lines.append(f"| {name} | {row['sps_median']:,.0f} | {row['sps_min']:,.0f}–"
+                         f"{row['sps_max']:,.0f} | " + " | ".join(cells)
+                         + f" | {row['peak_rss_mb']:,.0f} |")
+        lines.append("")
+        lines.append("Ratios: " + ", ".join(f"{k} = {v:.2f}" for k, v in
+                                             suite["ratios"].items()))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--suites", default="atari,minatar,cartpole",
+                        help="comma-separated: atari, minatar, cartpole")
+    parser.add_argument("--env", default=None, help="Atari game (default Breakout)")
+    parser.add_argument("--minatar-env", default=None, help="MinAtar id")
+    parser.add_argument("--repeats", type=int, default=3, help="A B C rounds")
+    parser.add_argument("--iterations", type=int, default=5, help="timed iterations per run")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
+    parser.add_argument("--raw-steps", type=int, default=20_000, help="raw-env agent steps")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-sb3", dest="sb3", action="store_false", help="skip the SB3 peer")
+    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override for every preset (repeatable)")
+    parser.add_argument("--smoke", action="store_true", help="tiny sizes: plumbing check")
+    parser.add_argument("--timeout", type=float, default=3600)
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--markdown", type=Path, default=None)
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--payload", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.worker:
+        p = json.loads(args.payload)
+        if args.worker == "train":
+            out = worker_train(p["preset"], p["env"], p["iterations"], p["warmup"],
+                               p["device"], p["overrides"])
+        elif args.worker == "raw_env":
+            out = worker_raw_env(p["preset"], p["env"], p["steps"], p["overrides"])
+        else:
+            out = worker_sb3(p["env"], p["iterations"], p["warmup"], p["device"])
+        print(json.dumps(out))
+        return 0
+
+    if args.smoke:
+        args.repeats = 1
+    suites = [s.strip() for s in args.suites.split(",") if s.strip()]
+    unknown = [s for s in suites if s not in SUITES]
+    if unknown:
+        parser.error(f"unknown suite(s) {unknown}; choose from {sorted(SUITES)}")
+    report = {"machine": machine_info(args.device), "repeats": args.repeats,
+              "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
+              "suites": [run_suite(s, args) for s in suites]}
+    text = markdown(report)
+    print(text)
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    if args.markdown:
+        args.markdown.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
