@@ -153,6 +153,9 @@ class Trainer:
             seed=cfg.seed + 2,
             autocast_dtype=self.autocast_dtype,
         )
+        model = self.envs.dynamics_model
+        if cfg.channels_last and len(single_obs.shape) == 3 and hasattr(model, "use_channels_last"):
+            model.use_channels_last()  # type: ignore[union-attr]
         self.action_generator = torch.Generator(device=self.device)
         self.action_generator.manual_seed(cfg.seed)
         self.minibatch_generator = torch.Generator()

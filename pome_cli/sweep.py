@@ -256,8 +256,14 @@ def _is_run_dir(run_dir: Path) -> bool:
 
 
 # --------------------------------------------------------------- one run (a Ray task)
-def _die_with_parent() -> None:  # pragma: no cover - runs in the child between fork and exec
-    """Linux: the run gets SIGTERM (it checkpoints and stops) if its Ray worker dies."""
+def _child_setup() -> None:  # pragma: no cover - runs in the child between fork and exec
+    """Lets the run see SIGINT/SIGTERM, and (Linux) get SIGTERM if its Ray worker dies.
+
+    Ray workers block SIGINT, and a child inherits the signal mask: unblocked here, so that
+    stopping a run with SIGINT writes its latest.pt. On its parent's death a run gets
+    SIGTERM, so it checkpoints and stops rather than running on as an orphan.
+    """
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
     if _LIBC is not None:
         _LIBC.prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
@@ -331,10 +337,14 @@ def _run_subprocess(cmd: list[str], log: Any) -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
-        preexec_fn=_die_with_parent if _LIBC is not None else None,
+        preexec_fn=_child_setup if os.name == "posix" else None,
     )
     try:
-        return proc.wait()
+        # Short waits, not one blocking wait: ray.cancel raises KeyboardInterrupt in this
+        # thread between bytecodes, which a blocking waitpid would never reach.
+        while True:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                return proc.wait(timeout=0.5)
     except KeyboardInterrupt:
         proc.send_signal(signal.SIGINT)
         try:
@@ -698,6 +708,11 @@ def _fmt_int(n: float) -> str:
     return f"{int(n):,}"
 
 
+def _count(n: float, noun: str) -> str:
+    """``_count(1, "env")`` → ``"1 env"``, ``_count(2, "env")`` → ``"2 envs"``."""
+    return f"{n:g} {noun}" + ("" if n == 1 else "s")
+
+
 def _steps_left(record: SweepRecord) -> int:
     return sum(max(0, r["total_steps"] - r["steps"]) for r in record.runs.values()
                if r["state"] != "finished")
@@ -713,8 +728,9 @@ def summary_line(record: SweepRecord, specs: list[RunSpec]) -> str:
     start = len(specs) - c["finished"] - resume
     rerun = f" ({c['failed']} of them failed before: rerun)" if c["failed"] else ""
     return (
-        f"sweep {record.out}: {len(specs)} runs = {len(plan.presets)} presets × "
-        f"{len(plan.envs)} envs × {len(plan.seeds)} seeds, {_fmt_int(total)} agent steps\n"
+        f"sweep {record.out}: {len(specs)} runs = {_count(len(plan.presets), 'preset')} × "
+        f"{_count(len(plan.envs), 'env')} × {_count(len(plan.seeds), 'seed')}, "
+        f"{_fmt_int(total)} agent steps\n"
         f"  {c['finished']} finished, {resume} to resume, {start} to start{rerun}; "
         f"{_fmt_int(_steps_left(record))} steps left"
     )
@@ -912,7 +928,9 @@ def run_sweep(
         print(dry_run(SweepRecord.open(out, plan, specs), specs, opts))
         return 0
     ray = import_ray()
-    SweepRecord.open(out, plan, specs)  # a different plan fails before Ray starts
+    SweepRecord.open(out, plan, specs)  # a different plan fails before anything is written
+    if opts.address is not None:
+        check_reachable(opts.address)
     with sweep_lock(out):
         record = SweepRecord.open(out, plan, specs)
         print(summary_line(record, specs), flush=True)
@@ -934,9 +952,10 @@ def run_sweep(
         with ray_session(opts.address) as where:
             slots = concurrency(ray, opts.cpus_per_run, opts.gpus_per_run, opts.max_concurrent)
             resources = ray.cluster_resources()
-            print(f"Ray: {where} ({resources.get('CPU', 0):g} CPUs, "
-                  f"{resources.get('GPU', 0):g} GPUs); up to {slots} runs at a time, "
-                  f"{opts.cpus_per_run:g} CPUs and {opts.gpus_per_run:g} GPUs each", flush=True)
+            print(f"Ray: {where} ({_count(resources.get('CPU', 0), 'CPU')}, "
+                  f"{_count(resources.get('GPU', 0), 'GPU')}); up to "
+                  f"{_count(slots, 'run')} at a time, {_count(opts.cpus_per_run, 'CPU')} and "
+                  f"{_count(opts.gpus_per_run, 'GPU')} each", flush=True)
             remote = ray.remote(execute_run).options(
                 num_cpus=opts.cpus_per_run, num_gpus=opts.gpus_per_run, max_retries=0
             )

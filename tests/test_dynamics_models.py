@@ -325,3 +325,31 @@ def test_ale_atari_vector_env(autoreset_mode: str) -> None:
         assert not results[1]["valid"].all()
         assert (results[1]["advantages"][~results[1]["valid"]] == 0).all()
     wrapper.close()
+
+
+@pytest.mark.parametrize("height", [84, 86])
+def test_sub_pixel_head_equals_a_transposed_convolution(height: int) -> None:
+    """The frame head is ConvTranspose2d(64 → C, 8, stride 4), computed another way."""
+    from wrappers.dynamics_models import SubPixelUpsample
+
+    torch.manual_seed(0)
+    hidden = (height - 8) // 4 + 1
+    out_pad = height - ((hidden - 1) * 4 + 8)
+    head = SubPixelUpsample(16, 3, 8, 4, output_padding=(out_pad, out_pad))
+    x = torch.randn(2, 16, hidden, hidden)
+    # The equivalent ConvTranspose2d weight (in, out, 8, 8): sub-pixel channel c·16 + 4·ry + rx
+    # at kernel tap (ky, kx) of the 2x2 conv is transposed-kernel row (1 − ky)·4 + ry.
+    w_sub = head.conv.weight.detach()  # (3·16, 16, 2, 2)
+    w_t = torch.zeros(16, 3, 8, 8)
+    for c in range(3):
+        for ry in range(4):
+            for rx in range(4):
+                for ky in range(2):
+                    for kx in range(2):
+                        w_t[:, c, (1 - ky) * 4 + ry, (1 - kx) * 4 + rx] = w_sub[
+                            c * 16 + ry * 4 + rx, :, ky, kx]
+    expected = torch.nn.functional.conv_transpose2d(
+        x, w_t, head.bias.detach(), stride=4, output_padding=out_pad)
+    got = head(x)
+    assert got.shape == (2, 3, height, height)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)

@@ -29,6 +29,7 @@ from torch import nn
 __all__ = [
     "FrameDynamicsModel",
     "GridDynamicsModel",
+    "SubPixelUpsample",
     "VectorDynamicsModel",
     "build_dynamics_model",
     "observation_scale",
@@ -45,6 +46,54 @@ def observation_scale(space: spaces.Space) -> float:
     return 1.0
 
 
+class SubPixelUpsample(nn.Module):
+    """A transposed convolution ``(in → out, kernel m·s, stride s)`` as conv + pixel shuffle.
+
+    ``ConvTranspose2d(k = m·s, stride s)`` writes output row ``s·q + r`` from input rows
+    ``q − m + 1 … q`` with kernel rows ``r + s·j``. The same sums are a ``Conv2d`` with an
+    ``m × m`` kernel and ``m − 1`` padding producing ``out·s²`` channels, one per sub-pixel
+    offset ``r``, rearranged by ``pixel_shuffle(s)``. ``output_padding`` rows are added at
+    the bottom/right, holding the bias as in ``ConvTranspose2d``.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int,
+        *,
+        output_padding: tuple[int, int] = (0, 0),
+    ) -> None:
+        super().__init__()
+        if kernel_size % stride != 0:
+            raise ValueError("kernel_size must be a multiple of stride")
+        self.multiple = kernel_size // stride
+        self.stride = stride
+        self.out_channels = out_channels
+        self.output_padding = output_padding
+        self.conv = nn.Conv2d(
+            in_channels,
+            out_channels * stride * stride,
+            self.multiple,
+            padding=self.multiple - 1,
+            bias=False,
+        )
+        self.bias = nn.Parameter(torch.zeros(out_channels))
+        # ConvTranspose2d's default initialisation, on the equivalent weight.
+        fan = out_channels * kernel_size * kernel_size
+        bound = 1.0 / math.sqrt(fan)
+        nn.init.uniform_(self.conv.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.pixel_shuffle(self.conv(x), self.stride)
+        pad_h, pad_w = self.output_padding
+        if pad_h or pad_w:
+            y = F.pad(y, (0, pad_w, 0, pad_h))
+        return y + self.bias[None, :, None, None]
+
+
 class FrameDynamicsModel(nn.Module):
     """One-hidden-layer convolutional transition model for stacked frames ``(C, H, W)``.
 
@@ -53,8 +102,10 @@ class FrameDynamicsModel(nn.Module):
     * input: the frames scaled to ``[0, 1]`` with the one-hot action concatenated as ``A``
       constant planes, ``(C + A, H, W)``;
     * hidden layer: ``Conv2d(C + A, hidden_channels, 8, stride 4)`` + ReLU, ``(64, 20, 20)``;
-    * frame head: ``ConvTranspose2d(hidden_channels, K, 8, stride 4)`` + sigmoid, back to
-      ``(K, H, W)``;
+    * frame head: a transposed convolution ``(hidden_channels → K, 8, stride 4)`` + sigmoid,
+      back to ``(K, H, W)``, computed as a sub-pixel convolution (:class:`SubPixelUpsample`:
+      the same function as ``ConvTranspose2d``, a test checks it, without oneDNN's slow CPU
+      path for transposed convolutions);
     * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer.
 
     ``predict="newest"`` (the default) sets ``K = 1``: the model predicts only the newest
@@ -100,16 +151,22 @@ class FrameDynamicsModel(nn.Module):
             width - ((hidden_w - 1) * stride + kernel_size),
         )
         out_channels = 1 if predict == "newest" else channels
-        self.frame_head = nn.ConvTranspose2d(
+        self.frame_head = SubPixelUpsample(
             hidden_channels, out_channels, kernel_size, stride, output_padding=out_pad
         )
         self.reward_head = nn.Linear(hidden_channels * hidden_h * hidden_w, 1)
+        self.memory_format = torch.contiguous_format
+
+    def use_channels_last(self) -> FrameDynamicsModel:
+        """Runs the convolutions in channels-last layout (the same function, laid out for speed)."""
+        self.memory_format = torch.channels_last
+        return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def hidden_features(self, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """ReLU(conv([frames/255, one_hot(a) planes])), computed without the planes."""
         channels = self.obs_shape[0]
         weight = self.hidden.weight
-        x = frames / 255.0
+        x = (frames / 255.0).contiguous(memory_format=self.memory_format)
         h = F.conv2d(x, weight[:, :channels], self.hidden.bias, self.hidden.stride)
         action_bias = weight[:, channels:].sum(dim=(2, 3))  # (hidden, A)
         h = h + action_bias.t()[actions.long()][:, :, None, None]

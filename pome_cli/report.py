@@ -1,0 +1,637 @@
+"""``pome report``: a sweep's final scores over seeds, next to the paper's tables.
+
+* A seed's final score is the mean raw score of its last :data:`LAST_GAMES` finished games
+  (fewer when fewer finished; the table says how many), as in the paper.
+* For each (env, preset): the mean over the finished seeds, the standard error
+  ``std(ddof=1) / sqrt(n)`` (undefined with one seed), the seeds and the steps reached.
+  Runs that are not finished (incomplete, running, failed) are listed apart, with their
+  steps, and never averaged in.
+* The baseline of an env is its preset with ``pome.target = model_free``; every other preset
+  is compared with it: win counts "A > B on W of N", and the relative improvement
+  ``100 · (A − B) / max(|B|, 1)`` in percent (the floor of 1 keeps games whose baseline
+  scores 0 finite).
+* The paper's columns come from ``pome_cli/paper_data`` (Tables 1 and 2 of Pan et al.).
+* Writes ``report.md``, ``report.csv`` and, with matplotlib, ``plots/curves_<env>.png``
+  (mean ± s.e. over seeds of the last-100-games score against agent steps) and
+  ``plots/relative_improvement.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pome_cli.errors import UserError
+
+LAST_GAMES = 100
+"""Finished games per seed in its final score (the paper's "last 100 episodes")."""
+CURVE_POINTS = 50
+"""Points of the common step grid of the learning curves."""
+IMPROVEMENT_CAP = 200.0
+"""Relative improvements beyond ±this many percent are drawn at the edge of the plot."""
+
+PAPER_TABLES = {
+    "table1": ("table1_ppo_vs_pome_decay.csv", "Table 1"),
+    "table2": ("table2_ppo_modelbased_pome_nondecay.csv", "Table 2"),
+}
+PRESET_COLUMNS = {
+    "atari-ppo": "ppo",
+    "atari-decay": "pome_decay",
+    "atari-nondecay": "pome_nondecay",
+    "atari-model-based": "ppo_model_based",
+}
+"""Which paper column a preset reproduces."""
+COLUMN_LABELS = {
+    "ppo": "PPO",
+    "pome_decay": "POME decay",
+    "pome_nondecay": "POME non-decay",
+    "ppo_model_based": "PPO model-based",
+}
+PAPER_CHOICES = ("auto", "table1", "table2", "none")
+
+
+# ------------------------------------------------------------------------ paper data
+@cache
+def paper_table(name: str) -> dict[str, dict[str, float]]:
+    """``{game: {column: score}}`` of one of the paper's tables, as shipped."""
+    filename, _ = PAPER_TABLES[name]
+    text = resources.files("pome_cli").joinpath(f"paper_data/{filename}").read_text()
+    return {
+        row["game"]: {k: float(v) for k, v in row.items() if k != "game"}
+        for row in csv.DictReader(io.StringIO(text))
+    }
+
+
+def paper_columns(choice: str, presets: list[str]) -> dict[str, str]:
+    """``{column: table}`` to show: those of ``choice``, or (auto) those the presets match."""
+    if choice not in PAPER_CHOICES:
+        raise UserError(f"--paper must be one of {', '.join(PAPER_CHOICES)}, got {choice!r}")
+    if choice == "none":
+        return {}
+    tables = [choice] if choice != "auto" else list(PAPER_TABLES)
+    wanted = {PRESET_COLUMNS[p] for p in presets if p in PRESET_COLUMNS}
+    out: dict[str, str] = {}
+    for table in tables:
+        for column in next(iter(paper_table(table).values())):
+            if column not in out and (choice != "auto" or column in wanted):
+                out[column] = table
+    return out
+
+
+# --------------------------------------------------------------------------- the runs
+@dataclass
+class RunData:
+    """One run of the sweep as found on disk."""
+
+    preset: str
+    env: str
+    seed: int
+    path: Path
+    status: str
+    """'finished', 'incomplete', 'running', 'failed' or 'missing' (never started)."""
+    steps: int = 0
+    total_steps: int | None = None
+    target: str | None = None
+    note: str = ""
+    episode_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def key(self) -> str:
+        return f"{self.preset}/{self.env}/seed{self.seed}"
+
+    @property
+    def final_games(self) -> int:
+        """Games in the final score: the last 100, or all when fewer finished."""
+        return min(LAST_GAMES, len(self.scores))
+
+    @property
+    def final_score(self) -> float:
+        """Mean raw score of the last 100 finished games (NaN without any)."""
+        n = self.final_games
+        return float(np.mean(self.scores[-n:])) if n else float("nan")
+
+
+def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(global_step, score)`` arrays of an ``episodes.csv`` (malformed rows skipped)."""
+    steps: list[int] = []
+    scores: list[float] = []
+    if not path.exists():
+        return np.zeros(0, np.int64), np.zeros(0)
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                step, score = int(float(row["global_step"])), float(row["score"])
+            except (KeyError, TypeError, ValueError):
+                continue
+            steps.append(step)
+            scores.append(score)
+    return np.asarray(steps, np.int64), np.asarray(scores, float)
+
+
+def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
+              error: str | None = None) -> RunData:
+    from pome_cli.run_dir import load_run_config
+    from pome_cli.sweep import run_progress
+
+    run = RunData(preset, env, seed, path, "incomplete")
+    run.steps = run_progress(path)[0]
+    try:
+        cfg = load_run_config(path)
+        run.total_steps = cfg.num_iterations * cfg.batch_size
+        run.target = cfg.pome.target
+    except UserError as exc:
+        run.note = str(exc)
+    run.episode_steps, run.scores = read_episodes(path / "episodes.csv")
+    if (path / "checkpoints" / "final.pt").exists():
+        run.status = "finished"
+    elif state == "running":
+        run.status = "running"
+    elif state == "failed":
+        run.status = "failed"
+        run.note = error or run.note
+    return run
+
+
+def find_runs(sweep_dir: Path) -> tuple[list[RunData], list[str]]:
+    """Every run of a sweep directory, and the preset order (the plan's when known)."""
+    from pome_cli.sweep import SweepRecord, is_locked
+
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise UserError(f"{sweep_dir} is not a directory")
+    record = SweepRecord.read(sweep_dir)
+    entries: dict[str, dict[str, Any]] = record["runs"] if record else {}
+    live = is_locked(sweep_dir)
+    runs: dict[str, RunData] = {}
+    for config in sorted(sweep_dir.glob("*/*/seed*/config.yaml")):
+        path = config.parent
+        match = re.fullmatch(r"seed(-?\d+)", path.name)
+        if match is None:
+            continue
+        preset, env, seed = path.parent.parent.name, path.parent.name, int(match.group(1))
+        key = f"{preset}/{env}/seed{seed}"
+        entry = entries.get(key, {})
+        state = entry.get("state")
+        if state == "running" and not live:
+            state = None
+        runs[key] = _load_run(path, preset, env, seed, state, entry.get("error"))
+    for key, entry in entries.items():
+        if key not in runs:
+            status = "failed" if entry.get("state") == "failed" else "missing"
+            runs[key] = RunData(entry["preset"], entry["env"], int(entry["seed"]),
+                                sweep_dir / key, status, total_steps=entry.get("total_steps"),
+                                note=entry.get("error") or "")
+    if not runs:
+        raise UserError(
+            f"no runs in {sweep_dir}: expected <preset>/<env>/seed<k>/ run directories "
+            "(made by 'pome sweep')"
+        )
+    order = list(record["plan"]["presets"]) if record else []
+    baselines = {r.preset for r in runs.values() if r.target == "model_free"}
+    order += sorted({r.preset for r in runs.values()} - set(order),
+                    key=lambda p: (p not in baselines, p))
+    return list(runs.values()), order
+
+
+# ------------------------------------------------------------------------ aggregation
+def mean_se(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error ``std(ddof=1)/sqrt(n)`` (NaN s.e. with fewer than 2)."""
+    if not values:
+        return float("nan"), float("nan")
+    arr = np.asarray(values, float)
+    se = float(np.std(arr, ddof=1) / math.sqrt(len(arr))) if len(arr) > 1 else float("nan")
+    return float(np.mean(arr)), se
+
+
+def relative_improvement(value: float, baseline: float) -> float:
+    """``100 · (value − baseline) / max(|baseline|, 1)``: percent over the baseline."""
+    return 100.0 * (value - baseline) / max(abs(baseline), 1.0)
+
+
+@dataclass
+class Cell:
+    """One (env, preset) row of the report."""
+
+    env: str
+    preset: str
+    target: str | None
+    finished: list[RunData]
+    others: list[RunData]
+    baseline: str | None = None
+    paper_column: str | None = None
+    paper: float = float("nan")
+    paper_ppo: float = float("nan")
+
+    @property
+    def seeds(self) -> list[float]:
+        """Final scores of the finished seeds that finished a game (the others have none)."""
+        return [r.final_score for r in self.finished if math.isfinite(r.final_score)]
+
+    @property
+    def gameless(self) -> int:
+        """Finished seeds without a single finished game."""
+        return len(self.finished) - len(self.seeds)
+
+    @property
+    def mean(self) -> float:
+        return mean_se(self.seeds)[0]
+
+    @property
+    def se(self) -> float:
+        return mean_se(self.seeds)[1]
+
+
+@dataclass
+class Report:
+    """Everything ``pome report`` writes, and the text it prints."""
+
+    cells: list[Cell]
+    runs: list[RunData]
+    wins: list[str]
+    paper_wins: list[str]
+    columns: dict[str, str]
+    files: list[Path] = field(default_factory=list)
+    text: str = ""
+
+
+def _env_order(envs: set[str]) -> list[str]:
+    from pome_cli.envs import paper_games
+
+    games = [g for g in paper_games() if g in envs]
+    return games + sorted(envs - set(games))
+
+
+def build_cells(runs: list[RunData], preset_order: list[str],
+                columns: dict[str, str]) -> list[Cell]:
+    """The (env, preset) rows, each with its baseline preset and paper numbers."""
+    cells: list[Cell] = []
+    for env in _env_order({r.env for r in runs}):
+        here = [r for r in runs if r.env == env]
+        row: list[Cell] = []
+        for preset in preset_order:
+            mine = [r for r in here if r.preset == preset]
+            if not mine:
+                continue
+            target = next((r.target for r in mine if r.target), None)
+            row.append(Cell(env, preset, target,
+                            sorted((r for r in mine if r.status == "finished"),
+                                   key=lambda r: r.seed),
+                            sorted((r for r in mine if r.status != "finished"),
+                                   key=lambda r: r.seed)))
+        baseline = next((c.preset for c in row if c.target == "model_free"), None)
+        for cell in row:
+            cell.baseline = baseline if cell.preset != baseline else None
+            _add_paper(cell, columns)
+        cells.extend(row)
+    return cells
+
+
+def _add_paper(cell: Cell, columns: dict[str, str]) -> None:
+    column = PRESET_COLUMNS.get(cell.preset)
+    if column is None or column not in columns:
+        return
+    table = paper_table(columns[column])
+    if cell.env not in table:
+        return
+    cell.paper_column = column
+    cell.paper = table[cell.env][column]
+    cell.paper_ppo = table[cell.env]["ppo"]
+
+
+def win_counts(cells: list[Cell]) -> list[str]:
+    """"A > B on W of N" for each preset A against its env's baseline B (finished only)."""
+    by_env = {(c.env, c.preset): c for c in cells}
+    tally: dict[tuple[str, str], list[int]] = {}
+    for cell in cells:
+        if cell.baseline is None or not cell.finished:
+            continue
+        base = by_env[(cell.env, cell.baseline)]
+        if not (math.isfinite(cell.mean) and math.isfinite(base.mean)):
+            continue
+        counts = tally.setdefault((cell.preset, cell.baseline), [0, 0, 0])
+        counts[0] += int(cell.mean > base.mean)
+        counts[1] += 1
+        counts[2] += int(cell.mean == base.mean)
+    return [f"{a} > {b} on {w} of {n}" + (f" ({t} tied)" if t else "")
+            for (a, b), (w, n, t) in tally.items()]
+
+
+def paper_win_counts(columns: dict[str, str], envs: list[str]) -> list[str]:
+    """The paper's win counts over all its games, and over the games of this sweep."""
+    lines = []
+    for column, table_name in columns.items():
+        if column == "ppo":
+            continue
+        table = paper_table(table_name)
+        label = f"{COLUMN_LABELS[column]} > PPO"
+        wins = sum(row[column] > row["ppo"] for row in table.values())
+        line = f"{label} on {wins} of {len(table)} ({PAPER_TABLES[table_name][1]})"
+        ours = [e for e in envs if e in table]
+        if ours and len(ours) < len(table):
+            here = sum(table[e][column] > table[e]["ppo"] for e in ours)
+            line += f"; on the {len(ours)} games of this sweep: {here} of {len(ours)}"
+        lines.append(line)
+    return lines
+
+
+# ----------------------------------------------------------------------------- output
+def _num(x: float, digits: int = 1) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:,.{digits}f}"
+
+
+def _pct(x: float) -> str:
+    return "—" if not math.isfinite(x) else f"{x:+.1f}%"
+
+
+def _steps(cell: Cell) -> str:
+    steps = sorted({r.steps for r in cell.finished})
+    if not steps:
+        return "—"
+    return f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}–{steps[-1]:,}"
+
+
+def _games(cell: Cell) -> str:
+    games = [r.final_games for r in cell.finished]
+    if not games:
+        return "—"
+    return str(LAST_GAMES) if min(games) == LAST_GAMES else f"{min(games)} (fewest)"
+
+
+def _improvement(cell: Cell, by_key: dict[tuple[str, str], Cell]) -> float:
+    if cell.baseline is None:
+        return float("nan")
+    base = by_key[(cell.env, cell.baseline)]
+    if not (math.isfinite(cell.mean) and math.isfinite(base.mean)):
+        return float("nan")
+    return relative_improvement(cell.mean, base.mean)
+
+
+def _paper_improvement(cell: Cell) -> float:
+    if cell.paper_column in (None, "ppo"):
+        return float("nan")
+    return relative_improvement(cell.paper, cell.paper_ppo)
+
+
+def markdown_table(cells: list[Cell], columns: dict[str, str]) -> str:
+    """The main table of ``report.md``."""
+    by_key = {(c.env, c.preset): c for c in cells}
+    head = ["env", "preset", "seeds", "final score", "s.e.", "steps", "games", "vs baseline"]
+    if columns:
+        head += ["paper", "paper vs PPO"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    for c in cells:
+        seeds = str(len(c.finished))
+        if c.gameless:
+            seeds += f" ({c.gameless} without a finished game)"
+        if c.others:
+            seeds += f" (+{len(c.others)} not finished)"
+        improvement = _improvement(c, by_key)
+        vs = "baseline" if c.target == "model_free" and c.baseline is None else (
+            f"{_pct(improvement)} vs {c.baseline}" if math.isfinite(improvement) else "—")
+        row = [c.env, c.preset, seeds, _num(c.mean), _num(c.se), _steps(c), _games(c), vs]
+        if columns:
+            label = f"{_num(c.paper)} ({COLUMN_LABELS[c.paper_column]})" if c.paper_column else "—"
+            row += [label, _pct(_paper_improvement(c))]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def unfinished_table(runs: list[RunData]) -> str:
+    """The runs not averaged in, with their steps."""
+    rest = sorted((r for r in runs if r.status != "finished"), key=lambda r: r.key)
+    if not rest:
+        return "Every run is finished."
+    lines = ["| run | status | steps | note |", "|---|---|---|---|"]
+    for r in rest:
+        total = f" of {r.total_steps:,}" if r.total_steps else ""
+        note = r.note.replace("|", "\\|")
+        lines.append(f"| {r.key} | {r.status} | {r.steps:,}{total} | {note} |")
+    return "\n".join(lines)
+
+
+def csv_text(cells: list[Cell]) -> str:
+    """``report.csv``: one row per (env, preset), numbers unrounded, empty for undefined."""
+    by_key = {(c.env, c.preset): c for c in cells}
+
+    def num(x: float) -> str:
+        return "" if x is None or not math.isfinite(x) else repr(float(x))
+
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow([
+        "env", "preset", "target", "baseline", "n_seeds", "n_not_finished", "mean", "se",
+        "steps_min", "steps_max", "games_min", "seed_scores", "rel_improvement_pct",
+        "paper_column", "paper", "paper_ppo", "paper_rel_improvement_pct",
+    ])
+    for c in cells:
+        steps = [r.steps for r in c.finished]
+        writer.writerow([
+            c.env, c.preset, c.target or "", c.baseline or "", len(c.finished), len(c.others),
+            num(c.mean), num(c.se), min(steps, default=""), max(steps, default=""),
+            min((r.final_games for r in c.finished), default=""),
+            ";".join(f"{r.seed}:{r.final_score!r}" for r in c.finished),
+            num(_improvement(c, by_key)), c.paper_column or "", num(c.paper),
+            num(c.paper_ppo), num(_paper_improvement(c)),
+        ])
+    return out.getvalue()
+
+
+# ------------------------------------------------------------------------------ plots
+def rolling_curve(run: RunData, grid: np.ndarray) -> np.ndarray:
+    """At each grid step: the mean score of the last 100 games finished by then (or NaN)."""
+    order = np.argsort(run.episode_steps, kind="stable")
+    steps, scores = run.episode_steps[order], run.scores[order]
+    cum = np.concatenate([[0.0], np.cumsum(scores)])
+    end = np.searchsorted(steps, grid, side="right")
+    start = np.maximum(0, end - LAST_GAMES)
+    count = end - start
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(count > 0, (cum[end] - cum[start]) / np.maximum(count, 1), np.nan)
+
+
+def curve_stats(runs: list[RunData], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard error over seeds of :func:`rolling_curve` (NaN where undefined)."""
+    curves = np.stack([rolling_curve(r, grid) for r in runs])
+    n = np.sum(np.isfinite(curves), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        total = np.nansum(curves, axis=0)
+        mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+        dev = np.nansum((curves - mean) ** 2, axis=0)
+        se = np.where(n > 1, np.sqrt(dev / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1)),
+                      np.nan)
+    return mean, se
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
+
+
+def _import_pyplot() -> Any:
+    try:
+        import matplotlib
+    except ImportError:
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(plt: Any, cells: list[Cell], env: str, path: Path) -> bool:
+    """Learning curves of one env: one line per preset, mean ± s.e. over finished seeds."""
+    mine = [c for c in cells if c.env == env and c.finished]
+    if not mine:
+        return False
+    top = max(r.steps for c in mine for r in c.finished)
+    grid = np.linspace(0, top, CURVE_POINTS + 1)[1:]
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for cell in mine:
+        mean, se = curve_stats(cell.finished, grid)
+        line = ax.plot(grid, mean, label=f"{cell.preset} ({len(cell.finished)} seeds)")[0]
+        ax.fill_between(grid, mean - np.nan_to_num(se), mean + np.nan_to_num(se),
+                        color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("agent steps")
+    ax.set_ylabel(f"score (mean of the last {LAST_GAMES} games)")
+    ax.set_title(f"{env}: mean ± s.e. over seeds")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_improvement(plt: Any, cells: list[Cell], path: Path) -> bool:
+    """Relative improvement of each non-baseline preset over its baseline, per env, sorted."""
+    by_key = {(c.env, c.preset): c for c in cells}
+    groups: dict[str, list[tuple[str, float, float]]] = {}
+    for c in cells:
+        value = _improvement(c, by_key)
+        if math.isfinite(value):
+            groups.setdefault(f"{c.preset} vs {c.baseline}", []).append(
+                (c.env, value, _paper_improvement(c)))
+    if not groups:
+        return False
+    heights = [max(1.6, 0.22 * len(g) + 0.9) for g in groups.values()]
+    fig, axes = plt.subplots(len(groups), 1, figsize=(7, sum(heights)), squeeze=False,
+                             gridspec_kw={"height_ratios": heights})
+    for ax, (title, rows) in zip(axes[:, 0], groups.items(), strict=True):
+        rows.sort(key=lambda row: row[1])
+        y = np.arange(len(rows))
+        values = np.array([v for _, v, _ in rows])
+        shown = np.clip(values, -IMPROVEMENT_CAP, IMPROVEMENT_CAP)
+        ax.barh(y, shown, color=np.where(values > 0, "tab:green", "tab:red"), label="ours")
+        paper = np.array([p for _, _, p in rows])
+        if np.isfinite(paper).any():
+            ax.plot(np.clip(paper, -IMPROVEMENT_CAP, IMPROVEMENT_CAP), y, "k|",
+                    markersize=9, label="paper")
+            ax.legend(fontsize=7, loc="lower right")
+        for yi, v, s in zip(y, values, shown, strict=True):
+            if v != s:
+                ax.text(s, yi, f" {v:+.0f}%", va="center", fontsize=6,
+                        ha="left" if v > 0 else "right")
+        ax.set_yticks(y, [env for env, _, _ in rows], fontsize=7)
+        ax.axvline(0, color="black", linewidth=0.8)
+        ax.set_xlabel("relative improvement, % = 100·(A − B)/max(|B|, 1)")
+        ax.set_title(title, fontsize=9)
+        ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def write_plots(cells: list[Cell], out: Path) -> list[Path]:
+    """The PNGs of the report; none (with a warning) without matplotlib."""
+    plt = _import_pyplot()
+    if plt is None:
+        print('warning: matplotlib is not installed, so no plots were written: '
+              'pip install "pome-rl[sweep]"', file=sys.stderr)
+        return []
+    plots = out / "plots"
+    plots.mkdir(parents=True, exist_ok=True)
+    files = []
+    for env in dict.fromkeys(c.env for c in cells):
+        path = plots / f"curves_{_safe(env)}.png"
+        if plot_curves(plt, cells, env, path):
+            files.append(path)
+    path = plots / "relative_improvement.png"
+    if plot_improvement(plt, cells, path):
+        files.append(path)
+    return files
+
+
+# ---------------------------------------------------------------------------- report
+def build_report(sweep_dir: Path, paper: str = "auto") -> Report:
+    """Reads a sweep directory and computes the report (writes nothing)."""
+    if paper not in PAPER_CHOICES:
+        raise UserError(f"--paper must be one of {', '.join(PAPER_CHOICES)}, got {paper!r}")
+    runs, order = find_runs(sweep_dir)
+    envs = _env_order({r.env for r in runs})
+    columns = paper_columns(paper, order)
+    if paper == "auto" and not any(e in paper_table("table1") for e in envs):
+        columns = {}
+    cells = build_cells(runs, order, columns)
+    return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns)
+
+
+def render_markdown(report: Report, sweep_dir: Path, plots: list[Path], out: Path) -> str:
+    """The text of ``report.md``."""
+    finished = sum(r.status == "finished" for r in report.runs)
+    lines = [
+        f"# Sweep report: {sweep_dir}",
+        "",
+        f"{finished} of {len(report.runs)} runs finished. A seed's final score is the mean "
+        f"raw score of its last {LAST_GAMES} finished games (fewer where fewer finished: "
+        "see *games*, the fewest over the seeds); *final score* is the mean over the "
+        "finished seeds and *s.e.* its standard error, std(ddof=1)/√n. *vs baseline*: "
+        "100·(A − B)/max(|B|, 1) against the env's PPO preset (pome.target = model_free). "
+        "Runs that are not finished are listed below and not averaged in.",
+    ]
+    if report.columns:
+        tables = sorted({PAPER_TABLES[t][1] for t in report.columns.values()})
+        lines += ["", f"*paper*: {' and '.join(tables)} of Pan et al., \"Policy Optimization "
+                  "with Model-based Explorations\", AAAI 2019 (10M agent steps, mean of the last "
+                  "100 episodes, 3 seeds), shipped in `pome_cli/paper_data/`."]
+    lines += ["", markdown_table(report.cells, report.columns), "", "## Win counts", ""]
+    lines += [f"- ours: {w}" for w in report.wins] or ["- ours: no preset with a baseline"]
+    lines += [f"- paper: {w}" for w in report.paper_wins]
+    lines += ["", "## Runs not averaged in", "", unfinished_table(report.runs)]
+    if plots:
+        lines += ["", "## Plots", ""]
+        lines += [f"![{p.stem}]({p.relative_to(out).as_posix()})" for p in plots]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(sweep_dir: Path, *, paper: str = "auto", out: Path | None = None) -> Report:
+    """``pome report``: writes report.md, report.csv and the plots; returns the report."""
+    from pome_cli.checkpoint import atomic_write_text
+
+    sweep_dir = Path(sweep_dir)
+    report = build_report(sweep_dir, paper)
+    out = Path(out) if out is not None else sweep_dir
+    out.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(report.cells, out)
+    atomic_write_text(out / "report.md", render_markdown(report, sweep_dir, plots, out))
+    atomic_write_text(out / "report.csv", csv_text(report.cells))
+    report.files = [out / "report.md", out / "report.csv", *plots]
+    summary = [markdown_table(report.cells, report.columns), ""]
+    summary += [f"ours:  {w}" for w in report.wins]
+    summary += [f"paper: {w}" for w in report.paper_wins]
+    unfinished = sum(r.status != "finished" for r in report.runs)
+    if unfinished:
+        summary.append(f"{unfinished} runs not finished (not averaged in): see report.md")
+    summary.append("wrote " + ", ".join(str(p) for p in report.files))
+    report.text = "\n".join(summary)
+    return report

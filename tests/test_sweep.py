@@ -1,0 +1,310 @@
+"""``pome sweep``: runs on a local Ray, skips what is finished, resumes, reports failures."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pome_cli.cli import main
+from pome_cli.errors import UserError
+from pome_cli.sweep import (
+    Plan,
+    classify_exit,
+    fmt_duration,
+    parse_address,
+    read_last_row,
+    split_list,
+)
+from tests.conftest import run_pome
+
+BUDGET = ["--total-timesteps", "1024", "--cpus-per-run", "1", "env.num_envs=2",
+          "ppo.num_steps=64"]
+TINY = ["--presets", "cartpole-ppo,cartpole-pome", "--envs", "CartPole-v1", "--seeds", "1,2",
+        *BUDGET]
+KEYS = [f"{p}/CartPole-v1/seed{s}" for p in ("cartpole-ppo", "cartpole-pome") for s in (1, 2)]
+
+
+def pome_in_process(*args: str) -> tuple[int, str, str]:
+    """Runs ``pome ARGS`` in this process (so it uses the module's Ray): (code, out, err)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+        else:
+            code = 0
+    return code, out.getvalue(), err.getvalue()
+
+
+def state(sweep_dir: Path) -> dict:
+    return json.loads((sweep_dir / "sweep.json").read_text())
+
+
+def mtimes(sweep_dir: Path) -> dict[str, int]:
+    """Modification times of every file under the run directories and logs."""
+    return {str(p.relative_to(sweep_dir)): p.stat().st_mtime_ns
+            for p in sweep_dir.rglob("*")
+            if p.is_file() and p.name not in ("sweep.json", ".sweep.lock")}
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray for the module; ``pome sweep`` in this process uses it."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             logging_level=logging.WARNING)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def finished_sweep(local_ray, tmp_path_factory) -> tuple[Path, int, str, str]:
+    sweep_dir = tmp_path_factory.mktemp("sweep") / "out"
+    code, out, err = pome_in_process("sweep", *TINY, "--out", str(sweep_dir))
+    return sweep_dir, code, out, err
+
+
+# ----------------------------------------------------------------------- a full sweep
+def test_sweep_finishes_every_run(finished_sweep):
+    sweep_dir, code, out, err = finished_sweep
+    assert code == 0, out + err
+    assert "4 finished, 0 failed, 0 left" in out
+    for key in KEYS:
+        run = sweep_dir / key
+        for name in ("config.yaml", "metrics.csv", "episodes.csv", "checkpoints/final.pt"):
+            assert (run / name).is_file(), (key, name)
+        assert read_last_row(run / "metrics.csv")["global_step"] == "1024"
+        assert "done   " + key in err
+    data = state(sweep_dir)
+    assert data["plan"] == {
+        "presets": ["cartpole-ppo", "cartpole-pome"], "envs": ["CartPole-v1"],
+        "seeds": [1, 2], "total_timesteps": 1024,
+        "overrides": ["env.num_envs=2", "ppo.num_steps=64"],
+    }
+    assert sorted(data["runs"]) == sorted(KEYS)
+    for entry in data["runs"].values():
+        assert (entry["state"], entry["action"], entry["attempts"]) == ("finished", "new", 1)
+        assert entry["steps"] == entry["total_steps"] == 1024
+        assert entry["sps"] > 0
+    from pome_cli.run_dir import load_run_config
+
+    cfg = load_run_config(sweep_dir / "cartpole-pome/CartPole-v1/seed2")
+    assert (cfg.seed, cfg.pome.target, cfg.torch_threads, cfg.env.num_envs) == (2, "pome", 1, 2)
+    assert load_run_config(sweep_dir / KEYS[0]).pome.target == "model_free"
+
+
+def test_rerun_starts_nothing_and_a_deleted_final_resumes_only_that_run(finished_sweep):
+    sweep_dir, code, _, _ = finished_sweep
+    assert code == 0
+    before = mtimes(sweep_dir)
+    code, out, err = pome_in_process("sweep", *TINY, "--out", str(sweep_dir))
+    assert code == 0, out + err
+    assert "all 4 runs are finished; nothing to start" in out
+    assert mtimes(sweep_dir) == before
+    assert all(r["attempts"] == 1 for r in state(sweep_dir)["runs"].values())
+
+    target = "cartpole-pome/CartPole-v1/seed1"
+    (sweep_dir / target / "checkpoints" / "final.pt").unlink()
+    code, out, err = pome_in_process("sweep", *TINY, "--out", str(sweep_dir))
+    assert code == 0, out + err
+    assert "3 finished, 1 to resume, 0 to start" in out
+    assert (sweep_dir / target / "checkpoints" / "final.pt").is_file()
+    log = (sweep_dir / "logs" / f"{target}.log").read_text()
+    assert log.count("==== ") == 2 and f"--resume {sweep_dir / target}" in log
+    after = mtimes(sweep_dir)
+    changed = {k for k in before if after.get(k) != before[k]}
+    assert changed and all(k.startswith((target, f"logs/{target}")) for k in changed), changed
+    runs = state(sweep_dir)["runs"]
+    assert (runs[target]["action"], runs[target]["attempts"]) == ("resume", 2)
+    assert all(runs[k]["attempts"] == 1 for k in KEYS if k != target)
+    assert all(r["state"] == "finished" for r in runs.values())
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
+    # The dynamics model's Adam refuses a negative learning rate: only the POME preset has
+    # a dynamics model, so only its run fails, and only when it starts.
+    args = ["sweep", "--presets", "cartpole-ppo,cartpole-pome", "--envs", "CartPole-v1",
+            "--seeds", "1", *BUDGET, "pome.model_lr=-1.0", "--out", str(tmp_path)]
+    code, out, err = pome_in_process(*args)
+    assert code == 1, out + err
+    runs = state(tmp_path)["runs"]
+    ppo, pome = runs["cartpole-ppo/CartPole-v1/seed1"], runs["cartpole-pome/CartPole-v1/seed1"]
+    assert ppo["state"] == "finished"
+    assert (tmp_path / "cartpole-ppo/CartPole-v1/seed1/checkpoints/final.pt").is_file()
+    assert pome["state"] == "failed"
+    assert "Invalid learning rate: -1.0" in pome["error"]
+    assert "FAILED cartpole-pome/CartPole-v1/seed1" in err
+    assert "failed: cartpole-pome/CartPole-v1/seed1: ValueError: Invalid learning rate" in out
+    # Rerunning retries the failed run only.
+    code, out, err = pome_in_process(*args)
+    assert code == 1, out + err
+    runs = state(tmp_path)["runs"]
+    assert runs["cartpole-pome/CartPole-v1/seed1"]["attempts"] == 2
+    assert runs["cartpole-ppo/CartPole-v1/seed1"]["attempts"] == 1
+
+
+@pytest.mark.slow
+def test_interrupting_the_sweep_stops_the_runs_and_a_rerun_resumes_them(tmp_path):
+    pytest.importorskip("ray")
+    args = ["sweep", "--presets", "cartpole-ppo", "--envs", "CartPole-v1", "--seeds", "1,2",
+            "--out", str(tmp_path), "--total-timesteps", "40960", "env.num_envs=2",
+            "ppo.num_steps=64", "checkpoint_every=5"]
+    proc = subprocess.Popen([sys.executable, "-m", "pome_cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        metrics = list(tmp_path.glob("*/*/seed*/metrics.csv"))
+        if len(metrics) == 2 and all(len(m.read_text().splitlines()) > 6 for m in metrics):
+            break
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, out + err
+    assert "rerun the same command to continue" in err
+    runs = state(tmp_path)["runs"]
+    for key, entry in runs.items():
+        assert entry["state"] == "interrupted", (key, entry)
+        assert 0 < entry["steps"] < 40960
+        assert (tmp_path / key / "checkpoints" / "latest.pt").is_file()
+        assert not (tmp_path / key / "checkpoints" / "final.pt").exists()
+    again = run_pome(*args, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "0 finished, 2 to resume, 0 to start" in again.stdout
+    for key, entry in state(tmp_path)["runs"].items():
+        assert (entry["state"], entry["action"], entry["attempts"]) == ("finished", "resume", 2)
+        assert read_last_row(tmp_path / key / "metrics.csv")["global_step"] == "40960"
+
+
+# -------------------------------------------------------------------------- dry run
+def test_dry_run_prints_the_plan_and_starts_nothing(tmp_path):
+    out_dir = tmp_path / "new"
+    code, out, err = pome_in_process("sweep", *TINY, "--out", str(out_dir), "--dry-run",
+                                     "--sps", "512", "--max-concurrent", "2")
+    assert code == 0, err
+    assert "4 runs = 2 presets × 1 env × 2 seeds, 4,096 agent steps" in out
+    assert "0 finished, 0 to resume, 4 to start" in out
+    assert "512 SPS per run (given by --sps) × 2 concurrent runs" in out
+    assert "= 1,024 SPS: about 4s" in out
+    assert not out_dir.exists()
+
+
+def test_dry_run_of_a_finished_sweep_uses_the_measured_sps(finished_sweep):
+    sweep_dir = finished_sweep[0]
+    before = mtimes(sweep_dir)
+    code, out, err = pome_in_process("sweep", *TINY, "--out", str(sweep_dir), "--dry-run")
+    assert code == 0, err
+    assert "4 finished, 0 to resume, 0 to start; 0 steps left" in out
+    assert "median measured over 4 runs of this sweep" in out
+    assert mtimes(sweep_dir) == before
+
+
+def test_paper49_expands_to_the_papers_games(tmp_path):
+    code, out, err = pome_in_process(
+        "sweep", "--presets", "atari-ppo,atari-decay,atari-nondecay,atari-model-based",
+        "--envs", "paper49", "--seeds", "1,2,3", "--out", str(tmp_path / "p"), "--dry-run",
+        "--sps", "1000", "--max-concurrent", "100")
+    assert code == 0, err
+    assert "588 runs = 4 presets × 49 envs × 3 seeds, 5,879,623,680 agent steps" in out
+    assert "atari-model-based" in out and "9,999,360" in out
+
+
+# ------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize(("args", "message"), [
+    (["--presets", "cartpole-ppo,cartpole-pomme"], "unknown preset 'cartpole-pomme'"),
+    (["--envs", "CartPole-v1,NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
+    (["ppo.num_stepz=3"], "unknown config key 'ppo.num_stepz'"),
+    (["ppo.num_minibatches=3"], "preset cartpole-ppo on CartPole-v1: invalid config"),
+    (["env.id=Pong"], "the sweep sets env.id itself; use --envs"),
+    (["--seeds", "1,x"], "--seeds: 'x' is not an integer"),
+    (["--cpus-per-run", "0"], "--cpus-per-run must be > 0"),
+    (["--address", "nohostport:"], "--address 'nohostport:'"),
+])
+def test_bad_input_exits_2_before_anything_starts(tmp_path, args, message):
+    base = {"--presets": "cartpole-ppo,cartpole-pome", "--envs": "CartPole-v1", "--seeds": "1"}
+    options = [item for k, v in base.items() if k not in args for item in (k, v)]
+    out_dir = tmp_path / "out"
+    code, out, err = pome_in_process("sweep", *options, *BUDGET, *args, "--out", str(out_dir))
+    assert code == 2, out + err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out_dir.exists()
+
+
+def test_a_directory_of_another_plan_is_refused(finished_sweep):
+    sweep_dir = finished_sweep[0]
+    before = mtimes(sweep_dir)
+    other = [a if a != "1,2" else "1,2,3" for a in TINY]
+    for extra in ([], ["--dry-run"]):
+        code, out, err = pome_in_process("sweep", *other, "--out", str(sweep_dir), *extra)
+        assert code == 2, out + err
+        assert f"{sweep_dir} belongs to a different sweep plan" in err
+        assert "seeds 1,2;" in err
+    assert mtimes(sweep_dir) == before
+
+
+def test_without_ray_sweep_says_how_to_install_it(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    code, _, err = pome_in_process("sweep", *TINY, "--out", str(tmp_path / "x"))
+    assert code == 2
+    assert 'pip install "pome-rl[sweep]"' in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_an_unreachable_address_exits_2_quickly(tmp_path):
+    pytest.importorskip("ray")
+    started = time.monotonic()
+    proc = run_pome("sweep", *TINY, "--out", str(tmp_path / "x"), "--address", "127.0.0.1:1",
+                    timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "cannot reach the Ray cluster at 127.0.0.1:1" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert time.monotonic() - started < 30
+
+
+# ---------------------------------------------------------------------------- helpers
+def test_plans_compare_regardless_of_list_order():
+    a = Plan(("p", "q"), ("E",), (1, 2), 100, ("x=1",))
+    assert a.identity() == Plan(("q", "p"), ("E",), (2, 1), 100, ("x=1",)).identity()
+    assert a.identity() != Plan(("p", "q"), ("E",), (1, 2), 200, ("x=1",)).identity()
+    assert Plan.from_dict(a.to_dict()) == a
+    assert split_list("a, b,a", "--x") == ["a", "b"]
+    with pytest.raises(UserError, match="comma-separated"):
+        split_list("a,,b", "--x")
+
+
+def test_exit_codes_map_to_states():
+    assert classify_exit(0, True, "") == ("finished", None)
+    assert classify_exit(0, False, "")[0] == "failed"
+    assert classify_exit(130, False, "") == ("interrupted", "stopped by SIGINT")
+    assert classify_exit(143, False, "") == ("interrupted", "stopped by SIGTERM")
+    assert classify_exit(-9, False, "") == ("failed", "killed by SIGKILL")
+    assert classify_exit(2, False, "x\nerror: bad thing\n\n") == ("failed", "error: bad thing")
+
+
+def test_read_last_row_skips_a_row_being_written(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_text("global_step,x\n1,a\n2,b\n3,")
+    assert read_last_row(path) == {"global_step": "2", "x": "b"}
+    path.write_text("global_step,x\n")
+    assert read_last_row(path) is None
+    assert read_last_row(tmp_path / "missing.csv") is None
+
+
+def test_addresses_and_durations():
+    assert parse_address("auto") is None
+    assert parse_address("10.0.0.5:6379") == ("10.0.0.5", 6379)
+    assert parse_address("ray://head") == ("head", 10001)
+    assert parse_address("head") == ("head", 6379)
+    assert [fmt_duration(s) for s in (5, 125, 7300, 200000)] == ["5s", "2m 05s", "2h 01m",
+                                                                  "2d 07h"]
+    assert fmt_duration(float("nan")) == "—"
