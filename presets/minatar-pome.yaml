@@ -1,7 +1,10 @@
 # POME on MinAtar (constant α = 0.1) (pip install "pome-rl[minatar]"): the CPU-scale stand-in for Atari.
 # MinAtar's five games are 10x10xC boolean grids; the network is the small CNN of
-# Young & Tian (2019): one 3x3 conv of 16 channels, a dense layer of 128.
+# Young & Tian (2019): one 3x3 conv of 16 channels, a dense layer of 128. Learning rate 1e-3
+# (annealed to 0), clip 0.2, value coefficient 0.5: CleanRL's small-env PPO settings with a
+# larger step size for the short 500k-step budget.
 description: "POME on MinAtar, constant α = 0.1 (only the POME settings differ from minatar-ppo)"
+torch_threads: 1  # the small CNN runs fastest on one thread
 env:
   id: MinAtar/Breakout-v1
   num_envs: 8

@@ -103,7 +103,7 @@ def test_frame_model_action_bias_equals_concatenated_planes(num_actions: int) ->
     with torch.no_grad():
         fast = model.hidden_features(frames, actions)
         naive = naive_hidden(model, frames, actions)
-    assert fast.shape == naive.shape == (6, 64, 20, 20)
+    assert fast.shape == naive.shape == (6, 32, 20, 20)
     torch.testing.assert_close(fast, naive, rtol=1e-5, atol=1e-5)
     # The action matters: a different action gives different features.
     assert not torch.allclose(fast, model.hidden_features(frames, (actions + 1) % num_actions))
@@ -234,10 +234,18 @@ def test_default_model_loss_falls_on_a_deterministic_env(kind: str, model_type: 
     assert isinstance(
         build_dynamics_model(env.single_observation_space, env.single_action_space), model_type
     )
-    losses = model_losses(kind, 5, model_lr=3e-3, model_epochs=8, model_minibatches=2)
+    if kind == "vector":
+        losses = model_losses(kind, 5, model_lr=3e-3, model_epochs=8, model_minibatches=2)
+        bound = 0.5
+    else:
+        # The grid model's skip makes its untrained prediction "the grid stays as it is", so
+        # the first rollout's loss is already that of copying the state; learning the moves
+        # takes it to about half of that (the resets after truncation stay unpredictable).
+        losses = model_losses(kind, 12, model_lr=1e-2, model_epochs=8, model_minibatches=2)
+        bound = 0.6
     first_t, first_r = losses[0]
     last_t, last_r = losses[-1]
-    assert last_t < 0.5 * first_t, losses
+    assert last_t < bound * first_t, losses
     assert last_r < 0.5 * first_r, losses
 
 

@@ -101,12 +101,20 @@ class FrameDynamicsModel(nn.Module):
 
     * input: the frames scaled to ``[0, 1]`` with the one-hot action concatenated as ``A``
       constant planes, ``(C + A, H, W)``;
-    * hidden layer: ``Conv2d(C + A, hidden_channels, 8, stride 4)`` + ReLU, ``(64, 20, 20)``;
+    * hidden layer: ``Conv2d(C + A, hidden_channels, 8, stride 4)`` + ReLU, ``(32, 20, 20)``;
     * frame head: a transposed convolution ``(hidden_channels → K, 8, stride 4)`` + sigmoid,
       back to ``(K, H, W)``, computed as a sub-pixel convolution (:class:`SubPixelUpsample`:
       the same function as ``ConvTranspose2d``, a test checks it, without oneDNN's slow CPU
       path for transposed convolutions);
-    * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer.
+    * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer;
+    * a skip from the input: the frame head's output is added, before the sigmoid, to
+      ``logit(f)`` of the frame ``f`` that the predicted one follows (``logit`` clamped at
+      ``1e-3``), so the untrained model predicts "nothing moves" and learns the changes.
+
+    Measured on 6,000 random-policy transitions (4 epochs of Adam at 2.5e-4 on 5,000, tested on
+    1,000): without the skip the newest frame's squared error was 0.048–0.078 (Breakout,
+    Seaquest), 100–300 times that of copying the last frame (0.00025, 0.00047); with it
+    0.00031 and 0.00052. 32 hidden channels did as well as 64 at half the cost.
 
     ``predict="newest"`` (the default) sets ``K = 1``: the model predicts only the newest
     frame of ``s_{t+1}`` and copies the ``C − 1`` frames that ``s_t`` already holds through
@@ -125,7 +133,7 @@ class FrameDynamicsModel(nn.Module):
         obs_shape: tuple[int, int, int],
         num_actions: int,
         *,
-        hidden_channels: int = 64,
+        hidden_channels: int = 32,
         predict: str = "newest",
         kernel_size: int = 8,
         stride: int = 4,
@@ -176,7 +184,10 @@ class FrameDynamicsModel(nn.Module):
         self, obs: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.hidden_features(obs, actions)
-        frames = torch.sigmoid(self.frame_head(h)) * 255.0
+        x = obs / 255.0
+        follows = x[:, -1:] if self.predict == "newest" else torch.cat([x[:, 1:], x[:, -1:]], 1)
+        logits = self.frame_head(h) + torch.logit(follows, eps=1e-3)
+        frames = torch.sigmoid(logits) * 255.0
         if self.predict == "newest":
             frames = torch.cat([obs[:, 1:], frames], dim=1)
         reward = self.reward_head(h.flatten(1)).squeeze(-1)
@@ -188,14 +199,21 @@ class GridDynamicsModel(nn.Module):
 
     MinAtar's observations are ``10×10×C`` boolean grids, channels last. The model permutes
     them to ``(C, H, W)``, concatenates the one-hot action as ``A`` constant planes, applies
-    ``Conv2d(C + A, hidden_channels, 3, padding 1)`` + ReLU (the hidden layer), and predicts
-    every cell of ``s_{t+1}`` with ``Conv2d(hidden_channels, C, 3, padding 1)`` + sigmoid; the
-    reward head is ``Linear(hidden_channels·H·W, 1)``. Unlike frame stacks, no part of the next
-    grid is known, so all of it is predicted. Output layout: ``(B, H, W, C)`` in ``[0, 1]``.
+    ``Conv2d(C + A, hidden_channels, 3, padding 1)`` + ReLU (the hidden layer, 16 channels,
+    as many as the agent's own convolution), and predicts every cell of ``s_{t+1}`` with
+    ``Conv2d(hidden_channels, C, 3, padding 1)`` plus a skip from the input, ``k_c·(s − ½)``
+    with a learned ``k_c`` per channel (initially 6), then a sigmoid; the reward head is
+    ``Linear(hidden_channels·H·W, 1)``. Unlike frame stacks, no part of the next grid is known,
+    so all of it is predicted. Output layout: ``(B, H, W, C)`` in ``[0, 1]``.
+
+    Measured on 24,000 random-policy transitions (4 epochs on 20,000, tested on 4,000):
+    held-out squared error 0.0070 (Breakout) and 0.0074 (SpaceInvaders) against 0.0128 and
+    0.0096 for copying the grid; without the skip 0.0093 and 0.0136 (64 channels: 0.0086 and
+    0.0103 at four times the cost).
     """
 
     def __init__(
-        self, obs_shape: tuple[int, int, int], num_actions: int, *, hidden_channels: int = 64
+        self, obs_shape: tuple[int, int, int], num_actions: int, *, hidden_channels: int = 16
     ) -> None:
         super().__init__()
         height, width, channels = obs_shape
@@ -203,6 +221,7 @@ class GridDynamicsModel(nn.Module):
         self.num_actions = num_actions
         self.hidden = nn.Conv2d(channels + num_actions, hidden_channels, 3, padding=1)
         self.grid_head = nn.Conv2d(hidden_channels, channels, 3, padding=1)
+        self.skip_scale = nn.Parameter(torch.full((channels,), 6.0))
         self.reward_head = nn.Linear(hidden_channels * height * width, 1)
 
     def forward(
@@ -213,7 +232,8 @@ class GridDynamicsModel(nn.Module):
         planes = F.one_hot(actions.long(), self.num_actions).to(x.dtype)
         planes = planes[:, :, None, None].expand(batch, self.num_actions, height, width)
         h = F.relu(self.hidden(torch.cat([x, planes], dim=1)))
-        grid = torch.sigmoid(self.grid_head(h)).permute(0, 2, 3, 1)
+        logits = self.grid_head(h) + self.skip_scale[None, :, None, None] * (x - 0.5)
+        grid = torch.sigmoid(logits).permute(0, 2, 3, 1)
         reward = self.reward_head(h.flatten(1)).squeeze(-1)
         return grid, reward
 
