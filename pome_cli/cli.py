@@ -164,7 +164,7 @@ def presets_show(name: str = typer.Argument(..., help="Preset name.")) -> None:
 @app.command()
 def envs() -> None:
     """List the supported environments."""
-    from pome_cli.envs import MINATAR_GAMES, paper_games
+    from pome_cli.envs import GYM_EXAMPLES, MINATAR_GAMES, paper_games
 
     games = paper_games()
     typer.echo(f"Atari, the paper's {len(games)} games (ale-py AtariVectorEnv; ROM ids work too):")
@@ -174,7 +174,7 @@ def envs() -> None:
     for game in MINATAR_GAMES:
         typer.echo(f"  MinAtar/{game}-v1")
     typer.echo("Gymnasium, with Discrete actions and Box observations, e.g.:")
-    for name in ("CartPole-v1", "Acrobot-v1", "MountainCar-v0", "LunarLander-v3"):
+    for name in GYM_EXAMPLES:
         typer.echo(f"  {name}")
 
 

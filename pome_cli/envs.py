@@ -29,12 +29,16 @@ from pome_cli.errors import UserError
 from pome_cli.suggest import did_you_mean
 
 __all__ = [
+    "GYM_EXAMPLES",
     "MINATAR_GAMES",
     "EnvSpec",
     "make_envs",
     "paper_games",
     "resolve_env",
 ]
+
+GYM_EXAMPLES = ("CartPole-v1", "Acrobot-v1", "MountainCar-v0")
+"""Gymnasium ids that ``pome envs`` lists as examples (any Discrete-action Box-obs id works)."""
 
 MINATAR_GAMES = ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")
 """MinAtar's five games; their ids are ``MinAtar/<Game>-v1`` (minimal action sets)."""

@@ -162,3 +162,16 @@ def test_minatar_and_gym_names():
     assert resolve_env("CartPole-v1").family == "gym"
     with pytest.raises(UserError, match="did you mean"):
         resolve_env("CartPol-v1")
+
+
+def test_every_non_atari_name_that_pome_envs_prints_builds():
+    from pome_cli.envs import GYM_EXAMPLES, MINATAR_GAMES
+
+    for name in [*GYM_EXAMPLES, *(f"MinAtar/{g}-v1" for g in MINATAR_GAMES)]:
+        envs, spec = make_envs(EnvConfig(id=name, num_envs=2))
+        try:
+            obs, _ = envs.reset(seed=0)
+            assert obs.shape[0] == 2
+            envs.step(np.zeros(2, dtype=np.int64))
+        finally:
+            envs.close()

@@ -552,6 +552,23 @@ def test_same_step_done_without_final_obs_is_refused() -> None:
         wrapper.step(np.zeros(2, np.int64))
 
 
+def test_same_step_done_missing_from_the_final_obs_mask_is_refused() -> None:
+    class HalfMask(StubEnv):
+        def step(
+            self, actions: np.ndarray
+        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+            obs, r, _, trunc, info = super().step(actions)
+            final = np.empty(2, dtype=object)
+            final[0] = obs[0]
+            info = {"final_obs": final, "_final_obs": np.array([True, False])}
+            return obs, r, np.ones(2, bool), trunc, info
+
+    wrapper = PomeVectorWrapper(HalfMask(), zero_value)
+    wrapper.reset()
+    with pytest.raises(RuntimeError, match=r"envs \[1\] ended an episode"):
+        wrapper.step(np.zeros(2, np.int64))
+
+
 # ------------------------------------------------------------- a real Gymnasium env
 @pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP])
 def test_cartpole_model_free_is_gae_under_gymnasium_autoreset(mode: AutoresetMode) -> None:

@@ -361,8 +361,13 @@ class PomeVectorWrapper(VectorWrapper):
                 "observation is needed to bootstrap truncations and to train the model"
             )
         final_obs = info["final_obs"]
-        mask = info.get("_final_obs", dones)
-        for i in np.flatnonzero(dones & np.asarray(mask, dtype=bool)):
+        mask = np.asarray(info.get("_final_obs", dones), dtype=bool)
+        if (dones & ~mask).any():
+            raise RuntimeError(
+                f"envs {np.flatnonzero(dones & ~mask).tolist()} ended an episode but "
+                "info['_final_obs'] does not mark their final observation"
+            )
+        for i in np.flatnonzero(dones):
             self._final_obs[(t, int(i))] = np.array(final_obs[i], copy=True)
 
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
