@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -27,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+from machine import machine_info  # bench/machine.py, beside this script
 
 PHASES = ("time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
           "time/update_s")
@@ -155,23 +155,6 @@ def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str,
 
 
 # ------------------------------------------------------------------------------ driver
-def machine_info(device: str) -> dict[str, Any]:
-    import torch
-
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(), "gpu": gpu, "device": device,
-            "python": platform.python_version(), "platform": platform.platform()}
-
-
 def run_worker(kind: str, payload: dict[str, Any], timeout: float) -> dict[str, Any]:
     """Runs one measurement in a fresh interpreter and returns its JSON result."""
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind,

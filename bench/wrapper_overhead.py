@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import time
 from collections import defaultdict
@@ -46,6 +44,7 @@ import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from machine import machine_info  # bench/machine.py, beside this script
 from torch import nn
 
 from wrappers import PomeVectorWrapper
@@ -279,25 +278,6 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
     return times
 
 
-def machine() -> dict[str, Any]:
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "onednn": torch.backends.mkldnn.is_available() and torch.backends.mkldnn.enabled,
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-    }
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed rollouts per setting")
@@ -310,7 +290,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.threads is not None:
         torch.set_num_threads(args.threads)
 
-    info = machine()
+    info = machine_info()
     print(
         f"machine: {info['cpu']}, {info['cores']} cores, torch {info['torch']} with "
         f"{info['torch_threads']} threads, oneDNN {'on' if info['onednn'] else 'off'}, "

@@ -168,7 +168,7 @@ def test_every_non_atari_name_that_pome_envs_prints_builds():
     from pome_cli.envs import GYM_EXAMPLES, MINATAR_GAMES
 
     for name in [*GYM_EXAMPLES, *(f"MinAtar/{g}-v1" for g in MINATAR_GAMES)]:
-        envs, spec = make_envs(EnvConfig(id=name, num_envs=2))
+        envs, _ = make_envs(EnvConfig(id=name, num_envs=2))
         try:
             obs, _ = envs.reset(seed=0)
             assert obs.shape[0] == 2

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -15,25 +14,14 @@ import numpy as np
 import pytest
 
 from pome_cli import config as config_mod
-from pome_cli.cli import main
 from pome_cli.report import paper_table, write_report
 from pome_cli.run_logger import METRIC_COLUMNS
 from pome_cli.sweep import sweep_lock
-from tests.conftest import run_pome
+from tests.conftest import pome_in_process, run_pome
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def pome_in_process(*args: str) -> tuple[int, str, str]:
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main(list(args))
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-        else:
-            code = 0
-    return code, out.getvalue(), err.getvalue()
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

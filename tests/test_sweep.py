@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import logging
 import signal
@@ -14,7 +12,6 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli.cli import main
 from pome_cli.errors import UserError
 from pome_cli.sweep import (
     Plan,
@@ -24,7 +21,7 @@ from pome_cli.sweep import (
     read_last_row,
     split_list,
 )
-from tests.conftest import run_pome
+from tests.conftest import pome_in_process, run_pome
 
 BUDGET = ["--total-timesteps", "1024", "--cpus-per-run", "1", "env.num_envs=2",
           "ppo.num_steps=64"]
@@ -33,17 +30,6 @@ TINY = ["--presets", "cartpole-ppo,cartpole-pome", "--envs", "CartPole-v1", "--s
 KEYS = [f"{p}/CartPole-v1/seed{s}" for p in ("cartpole-ppo", "cartpole-pome") for s in (1, 2)]
 
 
-def pome_in_process(*args: str) -> tuple[int, str, str]:
-    """Runs ``pome ARGS`` in this process (so it uses the module's Ray): (code, out, err)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main(list(args))
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-        else:
-            code = 0
-    return code, out.getvalue(), err.getvalue()
 
 
 def state(sweep_dir: Path) -> dict:

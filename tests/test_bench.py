@@ -1,0 +1,49 @@
+"""The benchmark scripts run end to end in their smoke modes (no speed is asserted)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PHASES = {"time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
+          "time/update_s"}
+
+
+def test_throughput_smoke(tmp_path: Path):
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
+         "atari,cartpole", "--no-sb3", "--json", str(out), "--markdown", str(md)],
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(out.read_text())
+    assert {"cpu", "cores", "torch", "torch_threads", "device"} <= set(report["machine"])
+    suites = {s["suite"]: s for s in report["suites"]}
+    assert set(suites) == {"atari", "cartpole"}
+    atari = suites["atari"]
+    assert set(atari["rows"]) == {"raw-env", "atari-ppo", "atari-nondecay", "atari-model-based"}
+    for name, row in atari["rows"].items():
+        assert row["repeats"] == 1 and not row["errors"], (name, row["errors"])
+        assert row["sps_median"] > 0 and row["peak_rss_mb"] > 0
+        if name != "raw-env":
+            assert set(row["phases"]) == PHASES
+    assert atari["rows"]["atari-nondecay"]["phases"]["time/model_train_s"] > 0
+    assert atari["rows"]["atari-ppo"]["phases"]["time/model_train_s"] < 1e-3  # no model
+    assert set(atari["ratios"]) == {"atari-nondecay/atari-ppo", "atari-model-based/atari-ppo",
+                                    "atari-ppo/raw-env"}
+    assert set(suites["cartpole"]["rows"]) == {"raw-env", "cartpole-ppo", "cartpole-pome"}
+    text = md.read_text()
+    assert "| atari-nondecay |" in text and "Ratios:" in text and report["machine"]["cpu"] in text
+
+
+def test_wrapper_overhead_smoke(tmp_path: Path):
+    out = tmp_path / "overhead.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "wrapper_overhead.py"), "--only", "cartpole",
+         "--repeats", "1", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "| CartPole" in proc.stdout
+    assert out.stat().st_size > 0
