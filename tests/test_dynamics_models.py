@@ -361,3 +361,25 @@ def test_sub_pixel_head_equals_a_transposed_convolution(height: int) -> None:
     got = head(x)
     assert got.shape == (2, 3, height, height)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("predict", ["newest", "all"])
+def test_frame_model_training_errors_equal_the_full_state_loss(predict: str) -> None:
+    """On frame stacks, the shortcut loss equals L_T of the full prediction, with its gradient."""
+    torch.manual_seed(0)
+    model = FrameDynamicsModel((4, 84, 84), 6, predict=predict)
+    frames = torch.randint(0, 256, (5, 5, 84, 84), dtype=torch.uint8)
+    obs, next_obs = frames[:, :4], frames[:, 1:]  # next_obs continues the stack
+    actions = torch.tensor([0, 1, 2, 3, 5])
+
+    pred, reward = model(obs.float(), actions)
+    full = ((pred - next_obs.float()) / 255.0).pow(2).flatten(1).mean(1)
+    (full.sum() + reward.sum()).backward()
+    grads_full = [p.grad.clone() for p in model.parameters()]
+    model.zero_grad()
+    errors, reward_fast = model.training_errors(obs.float(), actions, next_obs)
+    (errors.sum() + reward_fast.sum()).backward()
+    torch.testing.assert_close(errors, full, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(reward_fast, reward)
+    for g_fast, g_full in zip((p.grad for p in model.parameters()), grads_full, strict=True):
+        torch.testing.assert_close(g_fast, g_full, rtol=1e-4, atol=1e-8)

@@ -171,27 +171,57 @@ class FrameDynamicsModel(nn.Module):
         return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def hidden_features(self, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """ReLU(conv([frames/255, one_hot(a) planes])), computed without the planes."""
+        """ReLU(conv([frames/255, one_hot(a) planes])), computed without the planes.
+
+        The 1/255 scaling is folded into the kernel (``conv(x/255, W) = conv(x, W/255)``),
+        which saves a pass over the frames.
+        """
         channels = self.obs_shape[0]
         weight = self.hidden.weight
-        x = (frames / 255.0).contiguous(memory_format=self.memory_format)
-        h = F.conv2d(x, weight[:, :channels], self.hidden.bias, self.hidden.stride)
+        x = frames.contiguous(memory_format=self.memory_format)
+        h = F.conv2d(x, weight[:, :channels] / 255.0, self.hidden.bias, self.hidden.stride)
         action_bias = weight[:, channels:].sum(dim=(2, 3))  # (hidden, A)
         h = h + action_bias.t()[actions.long()][:, :, None, None]
         return F.relu(h)
+
+    def _predicted_frames(self, obs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """The frames the model predicts (``K`` of them), in ``[0, 1]``."""
+        if self.predict == "newest":
+            follows = obs[:, -1:]
+        else:
+            follows = torch.cat([obs[:, 1:], obs[:, -1:]], 1)
+        logits = self.frame_head(h) + torch.logit(follows / 255.0, eps=1e-3)
+        return torch.sigmoid(logits)
 
     def forward(
         self, obs: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.hidden_features(obs, actions)
-        x = obs / 255.0
-        follows = x[:, -1:] if self.predict == "newest" else torch.cat([x[:, 1:], x[:, -1:]], 1)
-        logits = self.frame_head(h) + torch.logit(follows, eps=1e-3)
-        frames = torch.sigmoid(logits) * 255.0
+        frames = self._predicted_frames(obs, h) * 255.0
         if self.predict == "newest":
             frames = torch.cat([obs[:, 1:], frames], dim=1)
         reward = self.reward_head(h.flatten(1)).squeeze(-1)
         return frames, reward
+
+    def training_errors(
+        self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample ``L_T`` and ``r̂`` for training, without building the whole prediction.
+
+        ``L_T`` is the mean squared error over all ``C`` frames of ``s_{t+1}/255``. With
+        ``predict="newest"`` the copied frames' share has no gradient (and is zero wherever
+        the observations are frame stacks), so it is left out: the error of the new frame
+        over ``C``. This skips building, scaling and comparing the ``C − 1`` copied frames.
+        """
+        h = self.hidden_features(obs, actions)
+        predicted = self._predicted_frames(obs, h)
+        reward = self.reward_head(h.flatten(1)).squeeze(-1)
+        if self.predict == "newest":
+            target = next_obs[:, -1:].float() / 255.0
+            errors = (predicted - target).pow(2).flatten(1).mean(1) / self.obs_shape[0]
+        else:
+            errors = (predicted - next_obs.float() / 255.0).pow(2).flatten(1).mean(1)
+        return errors, reward
 
 
 class GridDynamicsModel(nn.Module):

@@ -115,7 +115,10 @@ class PomeVectorWrapper(VectorWrapper):
         target: ``"pome"``, ``"model_free"`` or ``"model_based"``.
         dynamics_model: a module with ``forward(obs_float, actions) -> (next_obs_pred,
             reward_pred)`` in observation units, or ``None`` for the default of the spaces
-            (:func:`wrappers.dynamics_models.build_dynamics_model`).
+            (:func:`wrappers.dynamics_models.build_dynamics_model`). It may also define
+            ``training_errors(obs_float, actions, next_obs) -> (per-sample L_T, reward_pred)``,
+            equal to the wrapper's own ``L_T`` up to terms without gradient; the wrapper
+            then trains with it (the default frame model does, to skip its copied frames).
         model_lr: Adam learning rate of the dynamics model; an attribute a learner may anneal.
         model_epochs: passes over each rollout when training the model; 0 freezes it.
         model_minibatches: minibatches per pass.
@@ -538,14 +541,22 @@ class PomeVectorWrapper(VectorWrapper):
         indices = valid.nonzero().squeeze(1)
         count = indices.numel()
         minibatch = max(1, math.ceil(count / self.model_minibatches))
+        # A model may compute its training errors more cheaply than predict-then-compare.
+        training_errors = getattr(self.dynamics_model, "training_errors", None)
         losses = []
         for _ in range(self.model_epochs):
             order = indices[torch.randperm(count, generator=self._generator).to(indices.device)]
             for mb in order.split(minibatch):
                 with self._autocast():
-                    pred_next, pred_reward = self.dynamics_model(obs[mb].float(), actions[mb])
-                transition_loss = self._transition_errors(pred_next, next_obs[mb]).mean()
-                reward_loss = (pred_reward.reshape(-1) - rewards[mb]).pow(2).mean()
+                    if training_errors is not None:
+                        errors, pred_reward = training_errors(
+                            obs[mb].float(), actions[mb], next_obs[mb]
+                        )
+                    else:
+                        pred_next, pred_reward = self.dynamics_model(obs[mb].float(), actions[mb])
+                        errors = self._transition_errors(pred_next, next_obs[mb])
+                transition_loss = errors.float().mean()
+                reward_loss = (pred_reward.float().reshape(-1) - rewards[mb]).pow(2).mean()
                 loss = self.model_loss_coef * (transition_loss + reward_loss)
                 self.model_optimizer.zero_grad(set_to_none=True)
                 loss.backward()
