@@ -20,7 +20,7 @@ import signal
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -80,12 +80,10 @@ class TrainResult:
     """How a call of :meth:`Trainer.train` ended."""
 
     status: str
-    """'finished' or 'interrupted'."""
+    """'finished', 'interrupted', or 'paused' (stopped after max_iterations)."""
     global_step: int
     iteration: int
     checkpoint: Path | None
-    episodes: list[tuple[int, float, int]] = field(default_factory=list)
-    """Every (global_step, score, length) finished during this call."""
 
 
 def sample_actions(
@@ -280,7 +278,6 @@ class Trainer:
         logits_buf = torch.zeros(
             (num_steps, num_envs, int(self.raw_envs.single_action_space.n)), device=dev
         )
-        episodes: list[tuple[int, float, int]] = []
         recent: deque[float] = deque(maxlen=100)
 
         start_iteration = self.iteration + 1
@@ -300,6 +297,8 @@ class Trainer:
             self.envs.alpha = self.alpha(iteration)
 
             t_rollout = time.perf_counter()
+            iter_scores: list[float] = []
+            iter_lengths: list[int] = []
             info: dict[str, Any] = {}
             policy_s = step_s = 0.0
             for step in range(num_steps):
@@ -325,13 +324,14 @@ class Trainer:
                     for i in np.flatnonzero(info["_episode"]):
                         score = float(info["episode"]["r"][i])
                         length = int(info["episode"]["l"][i])
-                        episodes.append((step_now, score, length))
+                        iter_scores.append(score)
+                        iter_lengths.append(length)
                         recent.append(score)
                         logger.log_episode(step_now, score, length)
                         if on_episode is not None:
                             on_episode(step_now, score, length)
                 if stop:
-                    return self._interrupt(ckpt_dir, rng_at_start, episodes, logger)
+                    return self._interrupt(ckpt_dir, rng_at_start)
             rollout_s = time.perf_counter() - t_rollout
             self.global_step += num_steps * num_envs
             rollout = info[self.envs.info_key]
@@ -342,9 +342,6 @@ class Trainer:
             self.iteration = iteration
 
             valid = rollout["valid"]
-            iter_start = self.global_step - num_steps * num_envs
-            iter_scores = [s for (g, s, _) in episodes if g > iter_start]
-            iter_lengths = [n for (g, _, n) in episodes if g > iter_start]
             sps = (self.global_step - start_step) / max(time.perf_counter() - start_time, 1e-9)
             metrics = {
                 "global_step": self.global_step,
@@ -375,29 +372,21 @@ class Trainer:
             if iteration % cfg.checkpoint_every == 0 and iteration < cfg.num_iterations:
                 save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
             if stop:
-                return self._interrupt(ckpt_dir, None, episodes, logger)
+                return self._interrupt(ckpt_dir, None)
 
         if self.iteration >= cfg.num_iterations:
             state = self.state_dict()
             save_checkpoint(ckpt_dir / "latest.pt", state)
             save_checkpoint(ckpt_dir / "final.pt", state)
-            return TrainResult("finished", self.global_step, self.iteration,
-                               ckpt_dir / "final.pt", episodes)
+            return TrainResult("finished", self.global_step, self.iteration, ckpt_dir / "final.pt")
         save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
-        return TrainResult("paused", self.global_step, self.iteration,
-                           ckpt_dir / "latest.pt", episodes)
+        return TrainResult("paused", self.global_step, self.iteration, ckpt_dir / "latest.pt")
 
-    def _interrupt(
-        self,
-        ckpt_dir: Path,
-        rng: dict[str, Any] | None,
-        episodes: list[tuple[int, float, int]],
-        logger: RunLogger,
-    ) -> TrainResult:
+    def _interrupt(self, ckpt_dir: Path, rng: dict[str, Any] | None) -> TrainResult:
         """Saves the state of the last completed iteration (a partial rollout is dropped)."""
         path = ckpt_dir / "latest.pt"
         save_checkpoint(path, self.state_dict(rng))
-        return TrainResult("interrupted", self.global_step, self.iteration, path, episodes)
+        return TrainResult("interrupted", self.global_step, self.iteration, path)
 
     def _update(
         self,
