@@ -73,3 +73,13 @@ def pome_in_process(*args: str) -> tuple[int, str, str]:
         else:
             code = 0
     return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    """A Trainer built in-process may set torch's thread count: give each test the default."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)

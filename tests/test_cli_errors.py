@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 import pytest
 import torch
+
+from tests.conftest import pome_in_process, run_pome
+
+
+@pytest.fixture
+def pome():
+    """``pome ARGS`` in this process (the subprocess tests below keep one real exec per case)."""
+
+    def call(*args: str) -> subprocess.CompletedProcess[str]:
+        code, out, err = pome_in_process(*args)
+        return subprocess.CompletedProcess(args, code, out, err)
+
+    return call
 
 
 def assert_clean_error(proc, *fragments: str) -> None:
@@ -107,3 +121,13 @@ def test_bad_video_suffix(pome, cartpole_run: Path, tmp_path: Path, video: str):
         "eval", str(cartpole_run / "checkpoints" / "final.pt"), "--video", str(tmp_path / video)
     )
     assert_clean_error(proc, ".mp4 or .gif")
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["run", "--preset", "nope", "--dry-run"], "unknown preset 'nope'"),
+    (["run", "--preset", "cartpole-ppo", "--dry-run", "ppo.num_step=64"], "did you mean"),
+    (["eval", "missing.pt"], "checkpoint not found"),
+])
+def test_errors_from_the_console_script(args: list[str], fragment: str, tmp_path: Path):
+    """The same errors through a real interpreter: one line, exit 2, no traceback."""
+    assert_clean_error(run_pome(*args, cwd=tmp_path), fragment)
