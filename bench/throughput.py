@@ -190,6 +190,9 @@ def summarise(name: str, results: list[dict[str, Any]]) -> dict[str, Any]:
 
 def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     presets = SUITES[suite]
+    if args.presets:
+        chosen = [p for p in presets if p in args.presets.split(",")]
+        presets = tuple(chosen) or presets
     env = args.env if (suite == "atari" and args.env) else SUITE_ENVS[suite]
     if suite == "minatar" and args.minatar_env:
         env = args.minatar_env
@@ -268,6 +271,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
     parser.add_argument("--raw-steps", type=int, default=20_000, help="raw-env agent steps")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--presets", default=None,
+                        help="comma-separated subset of each suite's presets (the first is the "
+                             "baseline of the ratios)")
     parser.add_argument("--no-sb3", dest="sb3", action="store_false", help="skip the SB3 peer")
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every preset (repeatable)")

@@ -139,7 +139,7 @@ class Config:
     checkpoint_every: int = 25
     """Write checkpoints/latest.pt every this many iterations."""
     precision: str = "fp32"
-    """'fp32', or 'bf16' autocast for the networks' matmuls and convolutions (losses stay fp32)."""
+    """'fp32', 'bf16' (autocast for convolutions and matmuls; losses stay fp32), or 'auto'."""
     channels_last: bool = True
     """Frame networks: channels-last memory layout (same math, faster CPU convolutions)."""
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -205,7 +205,8 @@ def _validate(cfg: Config) -> None:
     need(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"),
          f"device must be 'auto', 'cpu' or 'cuda', got {cfg.device!r}")
     need(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
-    need(cfg.precision in ("fp32", "bf16"), f"precision must be fp32 or bf16: {cfg.precision!r}")
+    need(cfg.precision in ("fp32", "bf16", "auto"),
+         f"precision must be fp32, bf16 or auto, got {cfg.precision!r}")
 
 
 # --------------------------------------------------------------------------- schema keys

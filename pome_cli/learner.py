@@ -51,6 +51,26 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def native_bf16(device: torch.device, cpu_flags: str | None = None) -> bool:
+    """Whether ``device`` computes bf16 natively: a CUDA GPU that supports it, or a CPU with
+    AMX or AVX-512 BF16 (elsewhere bf16 is emulated and slower than fp32)."""
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if cpu_flags is None:
+        try:
+            cpu_flags = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    return "amx_bf16" in cpu_flags or "avx512_bf16" in cpu_flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` → ``bf16`` where the hardware has native bf16, else ``fp32``."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
 class StopFlag:
     """Set by SIGINT/SIGTERM while installed; the learner checks it between env steps."""
 
@@ -128,7 +148,8 @@ class Trainer:
         self.agent: ActorCritic = agent.to(self.device)
         if cfg.channels_last and len(single_obs.shape) == 3:
             self.agent.use_channels_last()
-        self.autocast_dtype = torch.bfloat16 if cfg.precision == "bf16" else None
+        self.precision = resolve_precision(cfg.precision, self.device)
+        self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
         self.optimizer = torch.optim.Adam(
             self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
         )
@@ -162,7 +183,7 @@ class Trainer:
         self.iteration = 0
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """bf16 autocast when ``precision='bf16'``, else nothing."""
+        """bf16 autocast when the precision is bf16, else nothing."""
         if self.autocast_dtype is None:
             return contextlib.nullcontext()
         return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
@@ -192,7 +213,7 @@ class Trainer:
             f"env {self.spec.display} ({self.spec.family}, {self.cfg.env.num_envs} envs) | "
             f"obs {tuple(obs.shape)} {obs.dtype} | actions {act.n} | "
             f"agent {agent_params:,} params | dynamics model {model_params:,} params | "
-            f"target {self.cfg.pome.target} | device {self.device}"
+            f"target {self.cfg.pome.target} | device {self.device} {self.precision}"
         )
 
     # ------------------------------------------------------------------ checkpointing

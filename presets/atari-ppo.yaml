@@ -5,6 +5,9 @@
 # batch of one update (8 envs x 128 steps = 1024 samples); as in ppo2 it is split into
 # 4 minibatches of 256 for each of the 4 epochs.
 description: "PPO on Atari (the paper's baseline): ppo2 settings, c_v = 1"
+# bf16 autocast on hardware with native bf16 (AMX or AVX-512 BF16 CPUs, CUDA GPUs), fp32
+# elsewhere; learning parity with fp32 was checked on MinAtar (README, Performance).
+precision: auto
 env:
   id: Seaquest
   num_envs: 8

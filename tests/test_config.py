@@ -96,3 +96,21 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == [str(len(C.preset_names())), "49"]
+
+
+def test_precision_auto_means_bf16_only_on_native_bf16_hardware():
+    import torch
+
+    from pome_cli.learner import native_bf16, resolve_precision
+
+    cpu = torch.device("cpu")
+    assert native_bf16(cpu, "flags : fpu sse avx512f amx_bf16 amx_tile")
+    assert native_bf16(cpu, "flags : fpu sse avx512f avx512_bf16")
+    assert not native_bf16(cpu, "flags : fpu sse avx2 avx512f")
+    assert resolve_precision("fp32", cpu) == "fp32"
+    assert resolve_precision("bf16", cpu) == "bf16"
+    assert resolve_precision("auto", cpu) == ("bf16" if native_bf16(cpu) else "fp32")
+    assert C.resolve("atari-ppo").precision == "auto"
+    assert C.resolve("cartpole-ppo").precision == "fp32"
+    with pytest.raises(UserError, match="precision must be"):
+        C.resolve("cartpole-ppo", ["precision=fp16"])
