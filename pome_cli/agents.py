@@ -7,6 +7,7 @@ Each agent maps float observations in their own units to ``(logits, value)`` wit
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,6 +24,20 @@ def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias_const: float = 
     return layer
 
 
+class InputScaledConv2d(nn.Conv2d):
+    """``Conv2d`` of ``x / input_scale``, computed as ``conv(x, W / input_scale)``.
+
+    The same function and parameters as scaling the input first, without a pass over it.
+    """
+
+    def __init__(self, *args: Any, input_scale: float = 1.0, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.input_scale = input_scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._conv_forward(x, self.weight / self.input_scale, self.bias)
+
+
 class ActorCritic(nn.Module):
     """A shared ``trunk``, then the policy ``actor`` and the value ``critic``.
 
@@ -37,14 +52,12 @@ class ActorCritic(nn.Module):
         actor: nn.Module,
         critic: nn.Module,
         *,
-        obs_scale: float = 1.0,
         channels_last_input: bool = False,
     ) -> None:
         super().__init__()
         self.trunk = trunk
         self.actor = actor
         self.critic = critic
-        self.obs_scale = obs_scale
         self.channels_last_input = channels_last_input
         self.memory_format = torch.contiguous_format
 
@@ -54,13 +67,12 @@ class ActorCritic(nn.Module):
         return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def _features(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.float()
-        if self.obs_scale != 1.0:
-            x = x / self.obs_scale
         if self.channels_last_input:
-            x = x.permute(0, 3, 1, 2)
-        if self.memory_format is torch.channels_last and x.dim() == 4:
-            x = x.contiguous(memory_format=torch.channels_last)
+            obs = obs.permute(0, 3, 1, 2)
+        if obs.dim() == 4:
+            x = obs.to(torch.float32, memory_format=self.memory_format)  # one conversion
+        else:
+            x = obs.float()
         return self.trunk(x)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -76,7 +88,8 @@ class ActorCritic(nn.Module):
 def _nature_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
     channels, height, width = obs_shape
     convs = nn.Sequential(
-        layer_init(nn.Conv2d(channels, 32, 8, stride=4)),
+        # The frames' 1/255 scaling is folded into the first kernel.
+        layer_init(InputScaledConv2d(channels, 32, 8, stride=4, input_scale=255.0)),
         nn.ReLU(),
         layer_init(nn.Conv2d(32, 64, 4, stride=2)),
         nn.ReLU(),
@@ -91,7 +104,6 @@ def _nature_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
         trunk,
         layer_init(nn.Linear(512, num_actions), std=0.01),
         layer_init(nn.Linear(512, 1), std=1.0),
-        obs_scale=255.0,
     )
 
 

@@ -392,20 +392,28 @@ class PomeVectorWrapper(VectorWrapper):
                 out.append(v)
         return torch.cat(out) if out else torch.zeros(0, device=self.device)
 
-    def _model_predictions(
-        self, obs: torch.Tensor, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``T̂(s, a)`` and ``r̂(s, a)`` in chunks, without gradients."""
+    def _model_evaluation(
+        self, obs: torch.Tensor, actions: torch.Tensor, true_next: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per sample: ``V(T̂(s, a))``, ``r̂(s, a)`` and ``L_T`` against the true next state.
+
+        In chunks of ``value_batch_size``, without gradients; a chunk's predicted states are
+        valued and compared while they are at hand, and never gathered for the whole rollout.
+        """
         assert self.dynamics_model is not None
-        preds, rewards = [], []
-        with torch.no_grad(), self._autocast():
-            for o, a in zip(
-                obs.split(self.value_batch_size), actions.split(self.value_batch_size), strict=True
+        values, rewards, errors = [], [], []
+        size = self.value_batch_size
+        with torch.no_grad():
+            for o, a, nxt in zip(
+                obs.split(size), actions.split(size), true_next.split(size), strict=True
             ):
-                p, r = self.dynamics_model(o.float(), a)
-                preds.append(p.float())
-                rewards.append(r.float().reshape(-1))
-        return torch.cat(preds), torch.cat(rewards)
+                with self._autocast():
+                    pred, reward = self.dynamics_model(o.float(), a)
+                pred = pred.float()
+                values.append(self._values_of(pred))
+                rewards.append(reward.float().reshape(-1))
+                errors.append(self._transition_errors(pred, nxt))
+        return torch.cat(values), torch.cat(rewards), torch.cat(errors)
 
     def _finish_rollout(self) -> dict[str, Any]:
         started = time.perf_counter()
@@ -461,18 +469,17 @@ class PomeVectorWrapper(VectorWrapper):
         flat_valid = valid.reshape(-1)
 
         if self.dynamics_model is not None:
-            pred_next, pred_rewards = self._model_predictions(flat_obs, flat_actions)
-            pred_values = self._values_of(pred_next).reshape(k, n)
+            pred_values, pred_rewards, transition_err = self._model_evaluation(
+                flat_obs, flat_actions, flat_next
+            )
             q_b = pome_math.model_based_target(
-                pred_rewards.reshape(k, n), pred_values, terminated, self.gamma
+                pred_rewards.reshape(k, n), pred_values.reshape(k, n), terminated, self.gamma
             )
             discrepancies = pome_math.discrepancy(q_b, q_f) * validf
             if bool(flat_valid.any()):
-                transition_err = self._transition_errors(pred_next, flat_next)
                 model_loss = float(transition_err[flat_valid].mean())
                 reward_err = (pred_rewards - rewards.reshape(-1)) ** 2
                 reward_model_loss = float(reward_err[flat_valid].mean())
-            del pred_next
 
         if self.target == "pome":
             median = pome_math.discrepancy_median(discrepancies, valid)
@@ -524,9 +531,16 @@ class PomeVectorWrapper(VectorWrapper):
         return result
 
     def _transition_errors(self, pred_next: torch.Tensor, true_next: torch.Tensor) -> torch.Tensor:
-        """Per-sample ``L_T``: the mean squared error of ``T̂`` on observations scaled to [0, 1]."""
-        diff = (pred_next.float() - true_next.float()) / self._obs_scale
-        return diff.pow(2).flatten(1).mean(dim=1)
+        """Per-sample ``L_T``: the mean squared error of ``T̂`` on observations scaled to [0, 1].
+
+        ``mean(((p − s) / scale)²) = mean((p − s)²) / scale²``; uint8 states are promoted to
+        float inside the subtraction, without a converted copy.
+        """
+        pred_next = pred_next.float()
+        if true_next.dtype == torch.bool:
+            true_next = true_next.to(pred_next.dtype)
+        squared = (pred_next - true_next).square().flatten(1).mean(dim=1)
+        return squared / (self._obs_scale * self._obs_scale)
 
     def _train_model(
         self,
