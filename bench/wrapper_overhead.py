@@ -5,12 +5,14 @@ out; the learner side is simulated by a value network that is evaluated once per
 handed over with ``provide_values`` (as ``examples/ppo_with_pome.py`` does). The wrapper
 itself is not modified: timing shims are put on the instance in place of ``_finish_rollout``
 (the end-of-rollout work), ``_train_model`` (the dynamics model's update), ``_values_of``
-(every value pass) and ``_model_predictions`` (the model's forward pass), and the phases are
+(every value pass) and ``_model_evaluation`` (the model's forward pass over the rollout, the
+values of its predicted states and their comparison with the true ones), and the phases are
 
 * ``advantages``: ``_finish_rollout`` minus ``_train_model``: the value passes (V(s_k), the
   values of the predicted states T̂(s_t, a_t) and of truncated final observations, plus every
   V(s_t) the learner did not provide), the model's forward pass and the math;
-* ``· value passes`` / ``· model forward``: those parts of it;
+* ``· value passes`` / ``· model forward``: those parts of it (``model forward`` is
+  ``_model_evaluation`` less the value passes made inside it, which count as value passes);
 * ``model training``: ``_train_model`` (``model_epochs`` passes of ``model_minibatches``
   Adam steps over the rollout).
 
@@ -251,7 +253,16 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
     wrapper._train_model = timed(wrapper._train_model, "train", sink)
     wrapper._values_of = timed(wrapper._values_of, "values", sink)
     if wrapper.dynamics_model is not None:
-        wrapper._model_predictions = timed(wrapper._model_predictions, "model", sink)
+        evaluation = timed(wrapper._model_evaluation, "model", sink)
+
+        def model_evaluation(*args: Any, **kwargs: Any) -> Any:
+            values_before = sink["values"]
+            try:
+                return evaluation(*args, **kwargs)
+            finally:
+                sink["values_in_model"] += sink["values"] - values_before
+
+        wrapper._model_evaluation = model_evaluation
 
     rng = np.random.default_rng(seed)
     obs, _ = wrapper.reset(seed=seed)
@@ -271,7 +282,7 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
         times["advantages"].append(1e3 * (sink["finish"] - train))
         times["· value passes"].append(1e3 * sink["values"])
         if wrapper.dynamics_model is not None:
-            times["· model forward"].append(1e3 * sink["model"])
+            times["· model forward"].append(1e3 * (sink["model"] - sink["values_in_model"]))
         if setting.with_training:
             times["model training"].append(1e3 * train)
     wrapper.close()
