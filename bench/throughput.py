@@ -227,8 +227,23 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     ratios[f"{presets[0]}/raw-env"] = base / rows["raw-env"]["sps_median"]
     if "sb3-ppo" in rows and rows["sb3-ppo"]["repeats"]:
         ratios[f"{presets[0]}/sb3-ppo"] = base / rows["sb3-ppo"]["sps_median"]
+    paired = {key: paired_ratio(results[key.split("/")[0]], results[key.split("/")[1]])
+              for key in ratios}
     return {"suite": suite, "env": env, "iterations": iterations, "warmup": warmup,
-            "overrides": overrides, "rows": rows, "ratios": ratios}
+            "overrides": overrides, "rows": rows, "ratios": ratios,
+            "paired_ratios": paired}
+
+
+def paired_ratio(numerator: list[dict[str, Any]], denominator: list[dict[str, Any]]
+                 ) -> float | None:
+    """Median over repeats of the ratio of two runs measured in the same repeat.
+
+    Runs of one repeat follow each other within minutes, so their ratio is less exposed to
+    the machine's drift than the ratio of the medians; ``None`` when no repeat has both.
+    """
+    ratios = [a["sps"] / b["sps"] for a, b in zip(numerator, denominator, strict=True)
+              if "sps" in a and "sps" in b and b["sps"] > 0]
+    return statistics.median(ratios) if ratios else None
 
 
 def markdown(report: dict[str, Any]) -> str:
@@ -254,8 +269,12 @@ def markdown(report: dict[str, Any]) -> str:
                          f"{row['sps_max']:,.0f} | " + " | ".join(cells)
                          + f" | {row['peak_rss_mb']:,.0f} |")
         lines.append("")
-        lines.append("Ratios: " + ", ".join(f"{k} = {v:.2f}" for k, v in
-                                             suite["ratios"].items()))
+        lines.append("Ratios of the medians: " + ", ".join(f"{k} = {v:.2f}" for k, v in
+                                                          suite["ratios"].items()))
+        lines.append("")
+        paired = suite.get("paired_ratios") or {}
+        lines.append("Median of the per-repeat ratios: " + ", ".join(
+            f"{k} = {v:.2f}" if v is not None else f"{k} = —" for k, v in paired.items()))
         lines.append("")
     return "\n".join(lines)
 

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = {"time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
           "time/update_s"}
@@ -34,9 +36,14 @@ def test_throughput_smoke(tmp_path: Path):
     assert atari["rows"]["atari-ppo"]["phases"]["time/model_train_s"] < 1e-3  # no model
     assert set(atari["ratios"]) == {"atari-nondecay/atari-ppo", "atari-model-based/atari-ppo",
                                     "atari-ppo/raw-env"}
+    # One repeat: the median of the per-repeat ratios is that repeat's ratio of the medians.
+    assert set(atari["paired_ratios"]) == set(atari["ratios"])
+    for key, value in atari["paired_ratios"].items():
+        assert value == pytest.approx(atari["ratios"][key]), key
     assert set(suites["cartpole"]["rows"]) == {"raw-env", "cartpole-ppo", "cartpole-pome"}
     text = md.read_text()
-    assert "| atari-nondecay |" in text and "Ratios:" in text and report["machine"]["cpu"] in text
+    assert "| atari-nondecay |" in text and report["machine"]["cpu"] in text
+    assert "Ratios of the medians:" in text and "Median of the per-repeat ratios:" in text
 
 
 def test_wrapper_overhead_smoke(tmp_path: Path):
