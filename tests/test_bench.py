@@ -54,3 +54,13 @@ def test_wrapper_overhead_smoke(tmp_path: Path):
     assert proc.returncode == 0, proc.stderr
     assert "| CartPole" in proc.stdout
     assert out.stat().st_size > 0
+
+
+def test_env_overlap_smoke():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "env_overlap.py"), "--steps", "2", "--repeats", "1"],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for loop in ("env only", "policy only", "sequential", "overlapped"):
+        line = next((ln for ln in proc.stdout.splitlines() if ln.startswith(loop)), None)
+        assert line is not None and "s per 16 agent steps" in line, proc.stdout
