@@ -14,6 +14,8 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from wrappers.tensor_layout import convolution_input
+
 __all__ = ["ActorCritic", "build_agent", "layer_init"]
 
 
@@ -69,10 +71,8 @@ class ActorCritic(nn.Module):
     def _features(self, obs: torch.Tensor) -> torch.Tensor:
         if self.channels_last_input:
             obs = obs.permute(0, 3, 1, 2)
-        if obs.dim() == 4:
-            x = obs.to(torch.float32, memory_format=self.memory_format)  # one conversion
-        else:
-            x = obs.float()
+        frames = obs.dim() == 4
+        x = convolution_input(obs, self.memory_format) if frames else obs.float()
         return self.trunk(x)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -26,6 +26,8 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
 
+from wrappers.tensor_layout import convolution_input
+
 __all__ = [
     "FrameDynamicsModel",
     "GridDynamicsModel",
@@ -178,10 +180,11 @@ class FrameDynamicsModel(nn.Module):
         """
         channels = self.obs_shape[0]
         weight = self.hidden.weight
-        x = frames.contiguous(memory_format=self.memory_format)
+        x = convolution_input(frames, self.memory_format)
         h = F.conv2d(x, weight[:, :channels] / 255.0, self.hidden.bias, self.hidden.stride)
         action_bias = weight[:, channels:].sum(dim=(2, 3))  # (hidden, A)
-        h = h + action_bias.t()[actions.long()][:, :, None, None]
+        # In the convolution's dtype, so that the layers after it need no cast of ``h``.
+        h = h + action_bias.t()[actions.long()][:, :, None, None].to(h.dtype)
         return F.relu(h)
 
     def _predicted_frames(self, obs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
