@@ -33,7 +33,7 @@ import torch
 from ale_py.vector_env import AtariVectorEnv
 
 from pome_cli.agents import build_agent
-from pome_cli.learner import native_bf16
+from pome_cli.learner import native_bf16, sample_actions
 
 
 def make_env(num_envs: int, threads: int) -> AtariVectorEnv:
@@ -59,10 +59,11 @@ def main(argv: list[str] | None = None) -> None:
     generator = torch.Generator().manual_seed(0)
 
     def act(obs: np.ndarray) -> np.ndarray:
+        """The learner's rollout step: uint8 frames in, sampled actions out."""
         with torch.inference_mode(), torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
-            logits, _ = agent(torch.from_numpy(obs).float())
-        gumbel = -torch.empty(logits.shape).exponential_(generator=generator).log()
-        return (logits.float() + gumbel).argmax(1).numpy().astype(np.int64)
+            logits, _ = agent(torch.from_numpy(obs))
+            actions, _ = sample_actions(logits.float(), generator)
+        return actions.numpy()
 
     def env_only() -> float:
         env8.reset(seed=0)
