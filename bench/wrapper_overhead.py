@@ -4,9 +4,10 @@ Fake vector envs return pre-generated random observations, so the env's own cost
 out; the learner side is simulated by a value network that is evaluated once per step and
 handed over with ``provide_values`` (as ``examples/ppo_with_pome.py`` does). The wrapper
 itself is not modified: timing shims are put on the instance in place of ``_finish_rollout``
-(the end-of-rollout work), ``_train_model`` (the dynamics model's update), ``_values_of``
-(every value pass) and ``_model_evaluation`` (the model's forward pass over the rollout, the
-values of its predicted states and their comparison with the true ones), and the phases are
+(the end-of-rollout work), ``_train_model`` (the dynamics model's update) and ``value_fn``
+(every value pass), and on ``pome_core._model_evaluation`` (the model's forward pass over
+the rollout, the values of its predicted states and their comparison with the true ones,
+restored after each setting), and the phases are
 
 * ``advantages``: ``_finish_rollout`` minus ``_train_model``: the value passes (V(s_k), the
   values of the predicted states T̂(s_t, a_t) and of truncated final observations, plus every
@@ -49,7 +50,7 @@ from gymnasium.vector.utils import batch_space
 from machine import machine_info  # bench/machine.py, beside this script
 from torch import nn
 
-from wrappers import PomeVectorWrapper
+from wrappers import PomeVectorWrapper, pome_core
 
 
 class FakeVectorEnv(VectorEnv):
@@ -251,9 +252,11 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
     sink: dict[str, float] = defaultdict(float)
     wrapper._finish_rollout = timed(wrapper._finish_rollout, "finish", sink)
     wrapper._train_model = timed(wrapper._train_model, "train", sink)
-    wrapper._values_of = timed(wrapper._values_of, "values", sink)
+    # Every value pass, the wrapper's (V(s_t), truncations) and the core's (predicted states).
+    wrapper.value_fn = timed(wrapper.value_fn, "values", sink)
+    original_evaluation = pome_core._model_evaluation
     if wrapper.dynamics_model is not None:
-        evaluation = timed(wrapper._model_evaluation, "model", sink)
+        evaluation = timed(original_evaluation, "model", sink)
 
         def model_evaluation(*args: Any, **kwargs: Any) -> Any:
             values_before = sink["values"]
@@ -262,7 +265,7 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
             finally:
                 sink["values_in_model"] += sink["values"] - values_before
 
-        wrapper._model_evaluation = model_evaluation
+        pome_core._model_evaluation = model_evaluation  # compute_pome looks it up per call
 
     rng = np.random.default_rng(seed)
     obs, _ = wrapper.reset(seed=seed)
@@ -286,6 +289,7 @@ def run_setting(setting: Setting, repeats: int, warmup: int, seed: int) -> dict[
         if setting.with_training:
             times["model training"].append(1e3 * train)
     wrapper.close()
+    pome_core._model_evaluation = original_evaluation  # no shims piled up across settings
     return times
 
 

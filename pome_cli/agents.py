@@ -46,21 +46,29 @@ class ActorCritic(nn.Module):
     The CNNs share their convolutional trunk and dense layer and have linear heads (the
     A3C/PPO architecture the paper uses); the MLP for vector observations has an identity
     trunk and separate actor and critic networks (as in CleanRL's ``ppo.py``).
+
+    Precision: under bf16 autocast only ``trunk[:fp32_start]`` (the convolutions) runs in
+    bf16. The layers from ``trunk[fp32_start]`` on and both heads run in float32 on float32
+    inputs, with autocast switched off, so ``V(s)`` and the logits are float32 numbers, not
+    bf16 numbers cast up: POME's ε compares values of nearby states, and bf16's 8 significant
+    bits flip the sign of ``ε − ε̄`` on a share of samples (README, "Precision").
     """
 
     def __init__(
         self,
-        trunk: nn.Module,
+        trunk: nn.Sequential | nn.Identity,
         actor: nn.Module,
         critic: nn.Module,
         *,
         channels_last_input: bool = False,
+        fp32_start: int = 0,
     ) -> None:
         super().__init__()
         self.trunk = trunk
         self.actor = actor
         self.critic = critic
         self.channels_last_input = channels_last_input
+        self.fp32_start = fp32_start
         self.memory_format = torch.contiguous_format
 
     def use_channels_last(self) -> ActorCritic:
@@ -68,21 +76,38 @@ class ActorCritic(nn.Module):
         self.memory_format = torch.channels_last
         return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
+    def _layers(self) -> tuple[list[nn.Module], list[nn.Module]]:
+        if isinstance(self.trunk, nn.Sequential):
+            layers = list(self.trunk)
+            return layers[: self.fp32_start], layers[self.fp32_start :]
+        return [], [self.trunk]
+
     def _features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The trunk's output, float32: the bf16-capable layers, then the float32 ones."""
         if self.channels_last_input:
             obs = obs.permute(0, 3, 1, 2)
         frames = obs.dim() == 4
         x = convolution_input(obs, self.memory_format) if frames else obs.float()
-        return self.trunk(x)
+        low, full = self._layers()
+        for layer in low:
+            x = layer(x)
+        with torch.autocast(x.device.type, enabled=False):
+            x = x.float()
+            for layer in full:
+                x = layer(x)
+        return x
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy logits ``(B, A)`` and values ``(B,)``."""
+        """Policy logits ``(B, A)`` and values ``(B,)``, float32."""
         h = self._features(obs)
-        return self.actor(h), self.critic(h).squeeze(-1)
+        with torch.autocast(h.device.type, enabled=False):
+            return self.actor(h), self.critic(h).squeeze(-1)
 
     def get_value(self, obs: torch.Tensor) -> torch.Tensor:
-        """``V(s)``, shape ``(B,)``."""
-        return self.critic(self._features(obs)).squeeze(-1)
+        """``V(s)``, shape ``(B,)``, float32."""
+        h = self._features(obs)
+        with torch.autocast(h.device.type, enabled=False):
+            return self.critic(h).squeeze(-1)
 
 
 def _nature_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
@@ -104,6 +129,7 @@ def _nature_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
         trunk,
         layer_init(nn.Linear(512, num_actions), std=0.01),
         layer_init(nn.Linear(512, 1), std=1.0),
+        fp32_start=1,
     )
 
 
@@ -121,6 +147,7 @@ def _minatar_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
         layer_init(nn.Linear(128, num_actions), std=0.01),
         layer_init(nn.Linear(128, 1), std=1.0),
         channels_last_input=True,
+        fp32_start=3,
     )
 
 
@@ -140,9 +167,12 @@ def _mlp(obs_dim: int, num_actions: int, hidden: int = 64) -> ActorCritic:
 def build_agent(observation_space: spaces.Space, action_space: spaces.Space) -> ActorCritic:
     """The network for a pair of single-env spaces (Discrete actions only)."""
     if not isinstance(action_space, spaces.Discrete):
-        raise ValueError(f"the learner supports Discrete action spaces, got {action_space}")
+        raise ValueError(
+            f"the learner supports Discrete action spaces only, got {action_space} "
+            "(the POME wrapper itself also handles Box actions, in a learner of your own)"
+        )
     if not isinstance(observation_space, spaces.Box):
-        raise ValueError(f"the learner supports Box observations, got {observation_space}")
+        raise ValueError(f"the learner supports Box observations only, got {observation_space}")
     shape = observation_space.shape
     n = int(action_space.n)
     if len(shape) == 3 and observation_space.dtype == np.uint8:

@@ -1,13 +1,19 @@
 """Checkpoints: written atomically, validated when read.
 
-A checkpoint is a ``torch.save`` dict with ``format`` = :data:`FORMAT`. Writing goes to a
-temporary file in the same directory, which is flushed, fsynced and renamed over the target,
-so a crash never leaves a half-written ``latest.pt``.
+A checkpoint is a ``torch.save`` dict with ``format`` = :data:`FORMAT` that holds only
+tensors and plain data (numbers, strings, lists, dicts; generator states as byte tensors).
+Reading uses ``torch.load(..., weights_only=True)``: a file that holds any other object, such
+as one that would run code when unpickled, is refused before anything in it runs.
+
+Writing goes to a temporary file in the same directory, which is flushed, fsynced and renamed
+over the target, so a crash never leaves a half-written ``latest.pt``; temporary files that a
+killed writer left behind are hidden (``.latest.pt.*.tmp``) and never read.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -38,6 +44,17 @@ def atomic_write_bytes(path: Path, write: Any) -> None:
         raise
 
 
+def remove_stale_temporaries(directory: Path) -> list[Path]:
+    """Deletes the temporary files that a killed writer left in ``directory``; returns them."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    stale = sorted(directory.glob(".*.tmp"))
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Writes ``text`` to ``path`` atomically."""
     atomic_write_bytes(path, lambda f: f.write(text.encode()))
@@ -57,7 +74,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise UserError(f"checkpoint is not a file: {path}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only" in str(exc).lower() or "weights_only" in str(exc):
+            raise UserError(
+                f"refusing to load {path}: it holds objects other than tensors and plain data "
+                "(unpickling them could run code); pome checkpoints never do"
+            ) from None
+        reason = " ".join(str(exc).split())[:160]
+        raise UserError(f"checkpoint {path} is corrupt or truncated ({reason})") from None
     except Exception as exc:  # torch raises many types for a damaged file
         reason = " ".join(str(exc).split())[:160]
         raise UserError(f"checkpoint {path} is corrupt or truncated ({reason})") from None

@@ -31,6 +31,12 @@ presets_app = typer.Typer(
     help="List the presets, or show one resolved.",
 )
 app.add_typer(presets_app, name="presets")
+config_app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help="Work with configs: presets, config files (*.yaml) and run directories.",
+)
+app.add_typer(config_app, name="config")
 
 
 @app.command()
@@ -45,7 +51,12 @@ def run(
         None, metavar="[KEY=VALUE]...", help="Config overrides, e.g. ppo.num_steps=64."
     ),
     preset: str = typer.Option(
-        config_mod.DEFAULT_PRESET, "--preset", help="Preset name (see 'pome presets')."
+        config_mod.DEFAULT_PRESET, "--preset",
+        help="Preset name (see 'pome presets'), or a config file ending in .yaml.",
+    ),
+    config_file: Path | None = typer.Option(
+        None, "--config",
+        help="A config file of your own (.yaml): any subset of the schema, 'base:' optional.",
     ),
     env: str | None = typer.Option(None, "--env", help="Environment (see 'pome envs')."),
     run_dir: Path | None = typer.Option(None, "--run-dir", help="Where the run is written."),
@@ -83,6 +94,7 @@ def run(
             ("--run-dir", run_dir is not None), ("--dry-run", dry_run),
             ("KEY=VALUE overrides", bool(overrides)),
             ("--preset", preset != config_mod.DEFAULT_PRESET),
+            ("--config", config_file is not None),
         ) if given]
         if extra:
             raise UserError(
@@ -90,8 +102,20 @@ def run(
             )
         code = resume_run(resume, device=device, track=track)
     else:
-        code = start_run(preset, list(overrides or []), options, run_dir=run_dir, dry_run=dry_run)
+        source = _config_source(preset, config_file)
+        code = start_run(source, list(overrides or []), options, run_dir=run_dir, dry_run=dry_run)
     raise typer.Exit(code)
+
+
+def _config_source(preset: str, config_file: Path | None) -> str:
+    """What ``pome run`` resolves: the ``--config`` file, else the ``--preset``."""
+    if config_file is None:
+        return preset
+    if preset != config_mod.DEFAULT_PRESET:
+        raise UserError("give --preset or --config, not both (a config file can say 'base:')")
+    if not config_mod.is_config_file(str(config_file)):
+        raise UserError(f"--config {config_file}: expected a file ending in .yaml")
+    return str(config_file)
 
 
 @app.command(name="eval")
@@ -151,14 +175,29 @@ def presets_list(ctx: typer.Context) -> None:
 
 
 @presets_app.command("show")
-def presets_show(name: str = typer.Argument(..., help="Preset name.")) -> None:
-    """Print a preset resolved over the schema."""
+def presets_show(
+    name: str = typer.Argument(..., help="Preset name, or a config file ending in .yaml."),
+) -> None:
+    """Print a preset (or config file) resolved over the schema."""
     cfg = config_mod.resolve(name)
     typer.echo(config_mod.to_yaml(cfg), nl=False)
     typer.echo(
         f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
         f"num_iterations={cfg.num_iterations}"
     )
+
+
+@config_app.command("diff")
+def config_diff(
+    a: str = typer.Argument(..., metavar="A", help="Preset, config file or run directory."),
+    b: str = typer.Argument(..., metavar="B", help="Preset, config file or run directory."),
+) -> None:
+    """The settings that differ between A and B, one 'key: a → b' line each."""
+    lines = config_mod.diff_lines(
+        config_mod.resolve(config_mod.diff_source(a)),
+        config_mod.resolve(config_mod.diff_source(b)),
+    )
+    typer.echo("\n".join(lines) if lines else f"{a} and {b} resolve to the same config")
 
 
 @app.command()

@@ -17,7 +17,10 @@ def sweep(
     overrides: list[str] = typer.Argument(
         None, metavar="[KEY=VALUE]...", help="Config overrides for every run."
     ),
-    presets: str = typer.Option(..., "--presets", help="Comma-separated presets."),
+    presets: str = typer.Option(
+        ..., "--presets",
+        help="Comma-separated presets and config files (.yaml; a file is named by its stem).",
+    ),
     envs: str = typer.Option(
         ..., "--envs", help="Comma-separated envs; 'paper49' = the paper's 49 Atari games."
     ),

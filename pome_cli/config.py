@@ -1,8 +1,9 @@
 """The typed configuration of ``pome run``: one schema, presets merged over it, overrides.
 
-Resolution order (later wins): the schema's defaults, ``presets/<name>.yaml``, the CLI's
-options (``--env``, ``--seed``, ...), then ``KEY=VALUE`` dotlist overrides. Derived sizes
-(``batch_size``, ``minibatch_size``, ``num_iterations``) are properties of :class:`Config`.
+Resolution order (later wins): the schema's defaults, ``presets/<name>.yaml`` or a config
+file of one's own (``*.yaml``, its ``base:`` chain first), the CLI's options (``--env``,
+``--seed``, ...), then ``KEY=VALUE`` dotlist overrides. Derived sizes (``batch_size``,
+``minibatch_size``, ``num_iterations``) are properties of :class:`Config`, never set.
 """
 
 from __future__ import annotations
@@ -10,12 +11,15 @@ from __future__ import annotations
 import ast
 import inspect
 import itertools
+import json
 import math
 from dataclasses import dataclass, field, fields, is_dataclass
 from functools import cache
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -24,6 +28,12 @@ from pome_cli.suggest import did_you_mean
 
 DEFAULT_PRESET = "atari-nondecay"
 """The preset of a bare ``pome run``."""
+CONFIG_SUFFIXES = (".yaml", ".yml")
+"""A ``--preset``/``--presets`` item ending in one of these is a config file, not a preset."""
+BASE_KEY = "base"
+"""The key of a config file naming what it builds on: a preset, or a file beside it."""
+DERIVED_KEYS = ("batch_size", "minibatch_size", "num_iterations")
+"""Properties of :class:`Config`, computed from other keys; a config never sets them."""
 
 
 @dataclass
@@ -42,14 +52,16 @@ class EnvConfig:
     """Atari: 84x84 grayscale frames stacked into one observation."""
     noop_max: int = 30
     """Atari: up to this many no-op actions at the start of each game."""
-    max_episode_frames: int = 108_000
-    """Atari: emulator frames per game before it is truncated (30 minutes of play)."""
+    max_episode_frames: int | None = None
+    """Atari: emulator frames per game before it is truncated; null: NoFrameskip-v4's cap."""
     repeat_action_probability: float = 0.0
     """Atari: sticky-action probability (ppo2 and the paper: 0)."""
     clip_rewards: bool = True
     """Atari: learn from sign(reward); logged scores stay raw game points."""
     life_loss_terminal: bool = True
     """Atari: a lost life ends the bootstrapping chain (the game itself goes on)."""
+    fire_on_life_loss: bool = False
+    """Atari: after a lost life force NOOP, FIRE, 2 in FIRE games (ppo2's FireResetEnv)."""
     max_episode_steps: int | None = None
     """Gymnasium envs: override the env's time limit (agent steps)."""
     vectorization: str = "sync"
@@ -79,7 +91,9 @@ class PPOConfig:
     adam_eps: float = 1e-5
     """Adam epsilon."""
     clip_coef: float = 0.1
-    """Surrogate clipping ε."""
+    """Surrogate clipping ε at the start."""
+    clip_schedule: str = "constant"
+    """'constant', or 'linear': ε annealed with the learning rate, ε·f (ppo2's Atari script)."""
     clip_vloss: bool = False
     """Clip the value loss as ppo2 does (the paper's L_v is unclipped)."""
     ent_coef: float = 0.01
@@ -113,7 +127,7 @@ class PomeConfig:
     model_minibatches: int = 4
     """Minibatches per pass of the dynamics model."""
     model_loss_coef: float = 2.0
-    """c_T: the model trains on c_T·(L_T + L_r)."""
+    """c_T: the model trains on c_T·L_T + L_r (L_r reaches only the reward head)."""
     frame_prediction: str = "newest"
     """Frame model: 'newest' (predict the new frame, copy the known ones) or 'all'."""
 
@@ -173,6 +187,8 @@ def _validate(cfg: Config) -> None:
     env, ppo, pome = cfg.env, cfg.ppo, cfg.pome
     need(env.num_envs >= 1, f"env.num_envs must be >= 1, got {env.num_envs}")
     need(env.vectorization in ("sync", "async"), "env.vectorization must be 'sync' or 'async'")
+    need(env.max_episode_frames is None or env.max_episode_frames >= 1,
+         f"env.max_episode_frames must be >= 1 or null, got {env.max_episode_frames}")
     need(ppo.num_steps >= 1, f"ppo.num_steps must be >= 1, got {ppo.num_steps}")
     need(ppo.update_epochs >= 1, "ppo.update_epochs must be >= 1")
     need(ppo.num_minibatches >= 1, "ppo.num_minibatches must be >= 1")
@@ -193,6 +209,8 @@ def _validate(cfg: Config) -> None:
     need(ppo.clip_coef > 0, "ppo.clip_coef must be > 0")
     need(ppo.max_grad_norm > 0, "ppo.max_grad_norm must be > 0")
     need(ppo.kl_coef >= 0, "ppo.kl_coef must be >= 0")
+    need(ppo.clip_schedule in ("constant", "linear"),
+         f"ppo.clip_schedule must be 'constant' or 'linear', got {ppo.clip_schedule!r}")
     need(pome.target in ("pome", "model_free", "model_based"),
          f"pome.target must be 'pome', 'model_free' or 'model_based', got {pome.target!r}")
     need(math.isfinite(pome.alpha) and pome.alpha >= 0, "pome.alpha must be >= 0")
@@ -253,16 +271,27 @@ def _flatten(container: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: container}
 
 
+def key_problem(key: str, where: str = "") -> str | None:
+    """Why ``key`` cannot be set (unknown, a group, derived), or ``None`` when it can."""
+    known = config_keys()
+    if key in known:
+        return None
+    at = f" in {where}" if where else ""
+    if key in {k.split(".")[0] for k in known if "." in k}:
+        lead = f"{where}: " if where else ""
+        return f"{lead}'{key}' is a group; set one of its keys, e.g. '{key}.…'"
+    if key.split(".")[-1] in DERIVED_KEYS:
+        return (f"'{key}'{at} is derived, not set: it follows from env.num_envs, "
+                "ppo.num_steps, ppo.num_minibatches and ppo.total_timesteps")
+    return f"unknown config key '{key}'{at}{did_you_mean(key, known)}"
+
+
 def check_keys(values: dict[str, Any], where: str) -> None:
     """Raises :class:`UserError` for a key the schema lacks, with a suggestion."""
-    known = config_keys()
-    groups = {k.split(".")[0] for k in known if "." in k}
     for key in _flatten(values):
-        if key in known:
-            continue
-        if key in groups:
-            raise UserError(f"{where}: '{key}' is a group; set one of its keys, e.g. '{key}.…'")
-        raise UserError(f"unknown config key '{key}' in {where}{did_you_mean(key, known)}")
+        problem = key_problem(key, where)
+        if problem is not None:
+            raise UserError(problem)
 
 
 def parse_overrides(overrides: list[str]) -> DictConfig:
@@ -299,6 +328,156 @@ def load_preset(name: str) -> DictConfig:
     return cfg  # type: ignore[return-value]
 
 
+# -------------------------------------------------------------------------- config files
+def is_config_file(name: str) -> bool:
+    """Whether a ``--preset``/``--presets`` item names a config file (``*.yaml``)."""
+    return name.lower().endswith(CONFIG_SUFFIXES)
+
+
+def source_label(name: str) -> str:
+    """How run directories and reports name a source: a preset's name, a file's stem."""
+    return Path(name).stem if is_config_file(name) else name
+
+
+def load_source(name: str) -> DictConfig:
+    """A preset (by name) or a config file (by path, its ``base:`` chain merged under it)."""
+    return load_config_file(Path(name)) if is_config_file(name) else load_preset(name)
+
+
+def load_config_file(path: Path, chain: tuple[Path, ...] = ()) -> DictConfig:
+    """A config file of one's own over its ``base:`` chain; errors name the file and line."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise UserError(f"config file {path} does not exist")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read config file {path}: {_one_line(exc)}") from None
+    data = _parse_file(path, text)
+    lines = key_lines(text)
+    base = data.pop(BASE_KEY, None)
+    _check_file_keys(path, data, lines)
+    layer = OmegaConf.create(data)
+    _check_file_types(path, layer, lines)
+    if base is None:
+        return layer
+    below = _load_base(path, base, lines.get(BASE_KEY, 1), (*chain, path.resolve()))
+    return OmegaConf.merge(below, layer)  # type: ignore[return-value]
+
+
+def _parse_file(path: Path, text: str) -> dict[str, Any]:
+    try:
+        data = OmegaConf.to_container(OmegaConf.create(text)) if text.strip() else {}
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or _one_line(exc)
+        raise UserError(f"{path}{line}: YAML syntax error: {problem}") from None
+    except OmegaConfBaseException as exc:
+        raise UserError(f"{path}: {_one_line(exc)}") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}:1: a config file must be a mapping of keys to values")
+    return data
+
+
+def key_lines(text: str) -> dict[str, int]:
+    """The 1-based line of every dotted key of a YAML mapping (``{}`` if it does not parse)."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError:
+        return {}
+    lines: dict[str, int] = {}
+
+    def walk(node: Any, prefix: str) -> None:
+        if not isinstance(node, yaml.MappingNode):
+            return
+        for key_node, value_node in node.value:
+            key = f"{prefix}{key_node.value}"
+            lines.setdefault(key, key_node.start_mark.line + 1)
+            walk(value_node, key + ".")
+
+    walk(root, "")
+    return lines
+
+
+def _line_of(key: str, lines: dict[str, int]) -> int:
+    """The line of ``key``, or of its nearest parent that has one."""
+    parts = key.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in lines:
+            return lines[".".join(parts[:n])]
+    return 1
+
+
+def _check_file_keys(path: Path, data: dict[str, Any], lines: dict[str, int]) -> None:
+    for key in _flatten(data):
+        problem = key_problem(key)
+        if problem is not None:
+            raise UserError(f"{path}:{_line_of(key, lines)}: {problem}")
+
+
+def _check_file_types(path: Path, layer: DictConfig, lines: dict[str, int]) -> None:
+    try:
+        OmegaConf.merge(OmegaConf.structured(Config), layer)
+    except OmegaConfBaseException as exc:
+        key = str(getattr(exc, "full_key", None) or "?")
+        value = getattr(exc, "value", None)
+        raise UserError(
+            f"{path}:{_line_of(key, lines)}: {key}={value!r} has the wrong type: "
+            f"{_one_line(exc)}"
+        ) from None
+
+
+def _load_base(path: Path, base: Any, line: int, chain: tuple[Path, ...]) -> DictConfig:
+    where = f"{path}:{line}"
+    if not isinstance(base, str) or not base.strip():
+        raise UserError(f"{where}: base must be a preset name or a .yaml path, got {base!r}")
+    if not is_config_file(base):
+        try:
+            return load_preset(base)
+        except UserError as exc:
+            raise UserError(f"{where}: base: {exc}") from None
+    target = path.parent / Path(base).expanduser()
+    if not target.is_file():
+        raise UserError(f"{where}: base file {target} does not exist")
+    if target.resolve() in chain:
+        cycle = " -> ".join(p.name for p in (*chain, target.resolve()))
+        raise UserError(f"{where}: base cycle: {cycle}")
+    return load_config_file(target, chain)
+
+
+def resolved_content(name: str) -> str:
+    """A source resolved over the schema alone, as canonical JSON (what a sweep plan pins)."""
+    return json.dumps(to_dict(resolve(name)), sort_keys=True, ensure_ascii=False)
+
+
+def diff_source(name: str) -> str:
+    """What ``pome config diff`` resolves for ``name``: a run directory means its config.yaml."""
+    path = Path(name).expanduser()
+    if path.is_dir():
+        config = path / "config.yaml"
+        if not config.is_file():
+            raise UserError(f"{path} is a directory without config.yaml (not a run directory)")
+        return str(config)
+    return name
+
+
+def diff_lines(a: Config, b: Config) -> list[str]:
+    """``key: a → b`` for every dotted key whose value differs, sorted by key."""
+    left, right = _flatten(to_dict(a)), _flatten(to_dict(b))
+    return [
+        f"{key}: {_scalar(left.get(key))} → {_scalar(right.get(key))}"
+        for key in sorted(set(left) | set(right))
+        if left.get(key) != right.get(key)
+    ]
+
+
+def _scalar(value: Any) -> str:
+    """A value as YAML writes it (``null``, ``true``, ``''``, ``0.001``)."""
+    text = yaml.safe_dump(value, default_flow_style=True, allow_unicode=True, width=1_000)
+    return text.removesuffix("\n").removesuffix("\n...").strip()
+
+
 def _one_line(exc: Exception) -> str:
     return " ".join(str(exc).split("\n")[0].split())
 
@@ -314,10 +493,10 @@ def resolve(
     overrides: list[str] | None = None,
     options: dict[str, Any] | None = None,
 ) -> Config:
-    """Schema ← preset ← CLI options ← overrides, validated, as a :class:`Config`."""
+    """Schema ← preset or config file ← CLI options ← overrides, validated, as a Config."""
     layers = [OmegaConf.structured(Config)]
     if isinstance(preset, str):
-        layers.append(load_preset(preset))
+        layers.append(load_source(preset))
     elif preset is not None:
         check_keys(OmegaConf.to_container(preset), "config")  # type: ignore[arg-type]
         layers.append(preset)

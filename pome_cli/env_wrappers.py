@@ -18,7 +18,26 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
+from wrappers import FORCED_ACTION_KEY
+
 __all__ = ["AtariLearningSignals", "EpisodeStatistics"]
+
+
+def _relaunch_actions(action_set: list[Any] | None) -> tuple[int, ...]:
+    """ppo2's relaunch after a lost life, as indices of the minimal action set.
+
+    ``EpisodicLifeEnv.reset`` takes one step of action 0 (NOOP), then ``FireResetEnv.reset``
+    takes actions 1 (FIRE) and 2; ``FireResetEnv`` wraps only games whose action meanings
+    include FIRE (and checks that FIRE is action 1). Games without FIRE: no forced steps.
+    """
+    if action_set is None:
+        raise ValueError("fire_on_life_loss needs the game's action set")
+    names = [getattr(a, "name", str(a)).upper() for a in action_set]
+    if "FIRE" not in names:
+        return ()
+    if names.index("FIRE") != 1 or len(names) < 3 or names[0] != "NOOP":
+        raise ValueError(f"unexpected action set for FIRE relaunch: {names}")
+    return (0, 1, 2)
 
 
 def _require_same_step(env: VectorEnv, who: str) -> None:
@@ -85,11 +104,27 @@ class AtariLearningSignals(VectorWrapper):
       ``info["final_obs"]`` holds it for those envs;
     * returns ``sign(reward)`` (``clip_rewards``);
     * records each game's raw score and length (agent steps) over all its lives in
-      ``info["episode"]`` when the game ends, and the raw rewards in ``info["raw_reward"]``.
+      ``info["episode"]`` when the game ends, and the raw rewards in ``info["raw_reward"]``;
+    * with ``fire_on_life_loss`` (games whose action set has FIRE), relaunches the game after
+      every lost life as ppo2's ``FireResetEnv`` over ``EpisodicLifeEnv`` does: the next
+      three steps of that env execute NOOP (``EpisodicLifeEnv``'s reset step), FIRE and
+      action 2, in place of the agent's actions. A vector env steps all its envs at once, so
+      these steps cannot be hidden as ppo2 hides them; they are marked instead with
+      ``info["forced_action"]`` (``True`` for that env), which makes them no transition for
+      :class:`~wrappers.PomeVectorWrapper` (``valid = False``: no advantage, no policy or
+      value loss, no model training), as they are invisible to ppo2's learner. Their raw
+      rewards still count in the game's score and their steps in its length. A game that ends
+      during them ends as usual, and the forced steps stop.
     """
 
     def __init__(
-        self, env: VectorEnv, *, life_loss_terminal: bool = True, clip_rewards: bool = True
+        self,
+        env: VectorEnv,
+        *,
+        life_loss_terminal: bool = True,
+        clip_rewards: bool = True,
+        fire_on_life_loss: bool = False,
+        action_set: list[Any] | None = None,
     ) -> None:
         super().__init__(env)
         _require_same_step(env, "AtariLearningSignals")
@@ -97,20 +132,36 @@ class AtariLearningSignals(VectorWrapper):
         self.clip_rewards = clip_rewards
         self._counter = _EpisodeCounter(self.num_envs)
         self._lives = np.zeros(self.num_envs, dtype=np.int64)
+        self.relaunch_actions = _relaunch_actions(action_set) if fire_on_life_loss else ()
+        """The actions forced after a lost life: (NOOP, FIRE, 2) in FIRE games, else none."""
+        self._forced_left = np.zeros(self.num_envs, dtype=np.int64)
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         self._counter.reset()
         self._lives[:] = info["lives"]
+        self._forced_left[:] = 0
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        forced = self._forced_left > 0
+        if forced.any():
+            actions = np.array(actions, copy=True)
+            sequence = np.asarray(self.relaunch_actions, dtype=actions.dtype)
+            position = len(sequence) - self._forced_left[forced]
+            actions[forced] = sequence[position]
+            self._forced_left[forced] -= 1
         obs, rewards, terminated, truncated, info = self.env.step(actions)
         info = dict(info)
+        if self.relaunch_actions:
+            info[FORCED_ACTION_KEY] = forced
         lives = np.asarray(info["lives"], dtype=np.int64)
         game_over = terminated | truncated
         life_lost = (lives < self._lives) & ~game_over
         self._lives[:] = lives
+        self._forced_left[game_over] = 0
+        if self.relaunch_actions:
+            self._forced_left[life_lost] = len(self.relaunch_actions)
         raw = np.asarray(rewards, dtype=np.float64)
         info["raw_reward"] = raw
         self._counter.add(raw, game_over, info)

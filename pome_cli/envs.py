@@ -2,11 +2,13 @@
 
 * Atari games go through ale-py's native ``AtariVectorEnv`` with the NoFrameskip-v4 / ppo2
   protocol: no sticky actions, 4 frames per step max-pooled, 84×84 grayscale, 4 stacked
-  frames, up to 30 no-op starts, FIRE on reset, a 108,000-frame cap; then
-  :class:`~pome_cli.env_wrappers.AtariLearningSignals` for life-loss terminals, clipped
-  rewards and raw whole-game scores. Paper names (``Seaquest``, ``MontezumaRevenge``), ROM ids
-  (``seaquest``) and Gymnasium ids (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``) all work;
-  the settings are ours, not those of the registered id.
+  frames, up to 30 no-op starts, FIRE on reset, NoFrameskip-v4's episode cap (400,000 frames,
+  300,000 for SpaceInvaders, as a truncation); then
+  :class:`~pome_cli.env_wrappers.AtariLearningSignals` for life-loss terminals, FIRE after a
+  lost life (``env.fire_on_life_loss``), clipped rewards and raw whole-game scores. Paper
+  names (``Seaquest``, ``MontezumaRevenge``), ROM ids (``seaquest``) and Gymnasium ids
+  (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``) all work; the settings are ours, not
+  those of the registered id.
 * MinAtar ids (``MinAtar/Breakout-v1``) need the ``minatar`` extra.
 * Any other Gymnasium id goes through ``gymnasium.make_vec`` with SAME_STEP autoreset.
 """
@@ -134,26 +136,53 @@ def resolve_env(name: str) -> EnvSpec:
     )
 
 
-def make_envs(env_cfg: EnvConfig, *, render_mode: str | None = None) -> tuple[VectorEnv, EnvSpec]:
-    """The learner's vector env (SAME_STEP autoreset, episode statistics in info)."""
+NOFRAMESKIP_V4_FRAME_CAP = 400_000
+"""Emulator frames per episode of gym's ``<Game>NoFrameskip-v4`` (``4 × 100,000``)."""
+
+NOFRAMESKIP_V4_FRAME_CAPS = {"space_invaders": 300_000}
+"""Games whose NoFrameskip-v4 cap differs (gym registered them with a frame skip of 3)."""
+
+
+def episode_frame_cap(rom: str, configured: int | None) -> int:
+    """The frame cap of a game: ``configured``, or NoFrameskip-v4's when it is ``None``."""
+    if configured is not None:
+        return int(configured)
+    return NOFRAMESKIP_V4_FRAME_CAPS.get(rom, NOFRAMESKIP_V4_FRAME_CAP)
+
+
+ATARI_SCREEN = (210, 160)
+"""The emulator's screen, height × width."""
+
+
+def make_envs(
+    env_cfg: EnvConfig, *, render_mode: str | None = None, atari_screen: bool = False
+) -> tuple[VectorEnv, EnvSpec]:
+    """The learner's vector env (SAME_STEP autoreset, episode statistics in info).
+
+    ``atari_screen``: Atari only, observations are the emulator's RGB screen
+    ``(1, 210, 160, 3)`` (one frame, not max-pooled) instead of the learner's 84×84 stack;
+    the game, its seeding, no-ops, FIRE and life handling are the same, so a copy stepped
+    with the same actions and seed plays the same game (``pome eval --video``).
+    """
     spec = resolve_env(env_cfg.id)
     if spec.family == "atari":
         from ale_py.vector_env import AtariVectorEnv
 
         threads = env_cfg.num_threads or min(os.cpu_count() or 1, env_cfg.num_envs)
+        height, width = ATARI_SCREEN if atari_screen else (84, 84)
         base = AtariVectorEnv(
             spec.name,
             env_cfg.num_envs,
             num_threads=threads,
             autoreset_mode=AutoresetMode.SAME_STEP,
-            max_num_frames_per_episode=env_cfg.max_episode_frames,
+            max_num_frames_per_episode=episode_frame_cap(spec.name, env_cfg.max_episode_frames),
             repeat_action_probability=env_cfg.repeat_action_probability,
             frameskip=env_cfg.frame_skip,
-            stack_num=env_cfg.frame_stack,
-            img_height=84,
-            img_width=84,
-            grayscale=True,
-            maxpool=True,
+            stack_num=1 if atari_screen else env_cfg.frame_stack,
+            img_height=height,
+            img_width=width,
+            grayscale=not atari_screen,
+            maxpool=not atari_screen,
             noop_max=env_cfg.noop_max,
             episodic_life=False,
             life_loss_info=False,
@@ -164,6 +193,8 @@ def make_envs(env_cfg: EnvConfig, *, render_mode: str | None = None) -> tuple[Ve
             base,
             life_loss_terminal=env_cfg.life_loss_terminal,
             clip_rewards=env_cfg.clip_rewards,
+            fire_on_life_loss=env_cfg.fire_on_life_loss,
+            action_set=list(base.ale.get_action_set()),
         )
         return envs, spec
     kwargs = {}

@@ -71,8 +71,7 @@ def grid_to_rgb(grid: np.ndarray, scale: int = 16) -> np.ndarray:
 
 def _frame(family: str, obs: np.ndarray, envs: Any) -> np.ndarray | None:
     if family == "atari":
-        gray = obs[0, -1]
-        return np.stack([gray] * 3, axis=-1).repeat(2, 0).repeat(2, 1)
+        return None  # recorded from the screen copy, see evaluate_checkpoint
     if family == "minatar":
         return grid_to_rgb(np.asarray(obs[0], dtype=bool))
     try:
@@ -106,6 +105,11 @@ def evaluate_checkpoint(
     env_cfg = dataclasses.replace(cfg.env, num_envs=num_envs)
     render = "rgb_array" if video_frames is not None else None
     envs, spec = make_envs(env_cfg, render_mode=render if _needs_render(cfg.env.id) else None)
+    # Atari video: the emulator's RGB screen of the game env 0 plays, from a one-env copy
+    # that gets env 0's seed and actions (ALE is deterministic without sticky actions).
+    screen = None
+    if video_frames is not None and spec.family == "atari":
+        screen, _ = make_envs(dataclasses.replace(env_cfg, num_envs=1), atari_screen=True)
     try:
         agent = build_agent(envs.single_observation_space, envs.single_action_space)
         try:
@@ -126,10 +130,15 @@ def evaluate_checkpoint(
         lengths: list[int] = []
         obs, _ = envs.reset(seed=seed)
         recording = video_frames is not None
-        if recording:
-            frame = _frame(spec.family, obs, envs)
-            if frame is not None:
-                video_frames.append(frame)
+
+        def record(frame: np.ndarray | None) -> None:
+            if recording and frame is not None:
+                video_frames.append(frame)  # type: ignore[union-attr]
+
+        if screen is not None:
+            record(screen.reset(seed=seed)[0][0, -1])
+        else:
+            record(_frame(spec.family, obs, envs))
         while (done_count < quota).any():
             with torch.no_grad():
                 logits, _ = agent(torch.from_numpy(obs).to(device))
@@ -139,11 +148,15 @@ def evaluate_checkpoint(
                     from pome_cli.learner import sample_actions
 
                     actions, _ = sample_actions(logits, generator)
-            obs, _, _, _, info = envs.step(actions.cpu().numpy())
-            if recording:
-                frame = _frame(spec.family, obs, envs)
-                if frame is not None:
-                    video_frames.append(frame)
+            actions_np = actions.cpu().numpy()
+            obs, _, _, _, info = envs.step(actions_np)
+            if recording and screen is not None:
+                screen_obs, *_, screen_info = screen.step(actions_np[:1])
+                if "_episode" in screen_info:  # the game's last screen, not the next game's
+                    screen_obs = screen_info["final_obs"]
+                record(screen_obs[0, -1])
+            elif recording:
+                record(_frame(spec.family, obs, envs))
             if "_episode" in info:
                 for i in np.flatnonzero(info["_episode"]):
                     if i == 0 and recording:
@@ -154,6 +167,8 @@ def evaluate_checkpoint(
                         lengths.append(int(info["episode"]["l"][i]))
     finally:
         envs.close()
+        if screen is not None:
+            screen.close()
     return EvalResult(
         env=spec.display,
         scores=scores,
@@ -186,10 +201,11 @@ def write_video(path: str | Path, frames: list[np.ndarray], fps: int = 30) -> No
         if suffix == ".gif":
             imageio.mimsave(tmp, frames, duration=1000 / fps, loop=0)
         else:
+            # H.264 in yuv420p needs even sides; pad by a row or column only where odd.
             height, width = frames[0].shape[:2]
-            pad = [(0, (-height) % 16), (0, (-width) % 16), (0, 0)]
+            pad = [(0, height % 2), (0, width % 2), (0, 0)]
             frames = [np.pad(f, pad) for f in frames]
-            imageio.mimsave(tmp, frames, fps=fps, macro_block_size=16)
+            imageio.mimsave(tmp, frames, fps=fps, macro_block_size=2)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

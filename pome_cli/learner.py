@@ -7,10 +7,11 @@ actor-critic on the PPO objective of the paper (eq. pome-obj)::
 
     L = −L^clip(θ) + β·KL[π_old || π_θ] − c_ent·H[π_θ] + c_v·L_v(φ)
 
-with advantages normalised per minibatch, global gradient clipping and the learning rate
-annealed linearly to 0. The dynamics model's own loss ``c_T·(L_T + L_r)`` is trained by the
-wrapper on the same rollout, at the same (annealed) learning rate unless ``pome.model_lr``
-sets one.
+with advantages normalised per minibatch (:func:`pome_cli.ppo_loss.ppo_loss`), global
+gradient clipping, and the learning rate (and, with ``ppo.clip_schedule: linear``, the clip
+range) annealed linearly to 0. The dynamics model's own loss ``c_T·L_T + L_r`` is trained by
+the wrapper on the same rollout, at the same (annealed) learning rate unless
+``pome.model_lr`` sets one.
 """
 
 from __future__ import annotations
@@ -34,8 +35,10 @@ from pome_cli.agents import ActorCritic, build_agent
 from pome_cli.checkpoint import save_checkpoint
 from pome_cli.config import Config
 from pome_cli.envs import EnvSpec, make_envs
+from pome_cli.errors import UserError
+from pome_cli.ppo_loss import ppo_loss
 from pome_cli.run_logger import RunLogger
-from wrappers import PomeVectorWrapper, pome_math
+from wrappers import PomeVectorWrapper
 
 __all__ = ["StopFlag", "TrainResult", "Trainer", "resolve_device"]
 
@@ -45,8 +48,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        from pome_cli.errors import UserError
-
         raise UserError("device 'cuda' was asked for but no CUDA device is available")
     return torch.device(name)
 
@@ -117,10 +118,6 @@ def sample_actions(
     return actions, logprobs
 
 
-def _weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    return (x * w).sum() / w.sum().clamp_min(1.0)
-
-
 def _mean_or_nan(values: list[float] | list[int]) -> float:
     return float(np.mean(values)) if values else float("nan")
 
@@ -142,9 +139,13 @@ class Trainer:
         self.raw_envs, self.spec = make_envs(cfg.env)
         single_obs = self.raw_envs.single_observation_space
         single_act = self.raw_envs.single_action_space
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(cfg.seed)
-            agent = build_agent(single_obs, single_act)
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(cfg.seed)
+                agent = build_agent(single_obs, single_act)
+        except ValueError as exc:
+            self.raw_envs.close()
+            raise UserError(f"{self.spec.display}: {exc}") from None
         self.agent: ActorCritic = agent.to(self.device)
         if cfg.channels_last and len(single_obs.shape) == 3:
             self.agent.use_channels_last()
@@ -153,8 +154,25 @@ class Trainer:
         self.optimizer = torch.optim.Adam(
             self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
         )
+        try:
+            self.envs = self._wrap(cfg)
+        except ValueError as exc:
+            self.raw_envs.close()
+            raise UserError(f"{self.spec.display}: {exc}") from None
+        model = self.envs.dynamics_model
+        if cfg.channels_last and len(single_obs.shape) == 3 and hasattr(model, "use_channels_last"):
+            model.use_channels_last()  # type: ignore[union-attr]
+        self.action_generator = torch.Generator(device=self.device)
+        self.action_generator.manual_seed(cfg.seed)
+        self.minibatch_generator = torch.Generator()
+        self.minibatch_generator.manual_seed(cfg.seed + 1)
+        self.global_step = 0
+        self.iteration = 0
+
+    def _wrap(self, cfg: Config) -> PomeVectorWrapper:
+        """The POME wrapper over the raw envs, as the config says."""
         pome = cfg.pome
-        self.envs = PomeVectorWrapper(
+        return PomeVectorWrapper(
             self.raw_envs,
             self.value_fn,
             num_steps=cfg.ppo.num_steps,
@@ -172,15 +190,6 @@ class Trainer:
             seed=cfg.seed + 2,
             autocast_dtype=self.autocast_dtype,
         )
-        model = self.envs.dynamics_model
-        if cfg.channels_last and len(single_obs.shape) == 3 and hasattr(model, "use_channels_last"):
-            model.use_channels_last()  # type: ignore[union-attr]
-        self.action_generator = torch.Generator(device=self.device)
-        self.action_generator.manual_seed(cfg.seed)
-        self.minibatch_generator = torch.Generator()
-        self.minibatch_generator.manual_seed(cfg.seed + 1)
-        self.global_step = 0
-        self.iteration = 0
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
         """bf16 autocast when the precision is bf16, else nothing."""
@@ -259,6 +268,13 @@ class Trainer:
         ppo = self.cfg.ppo
         return ppo.learning_rate * (self.schedule_fraction(iteration) if ppo.anneal_lr else 1.0)
 
+    def clip_coef(self, iteration: int) -> float:
+        """The clip range of ``iteration``: ``ε·f`` under the linear schedule (ppo2), else ``ε``."""
+        ppo = self.cfg.ppo
+        if ppo.clip_schedule == "linear":
+            return ppo.clip_coef * self.schedule_fraction(iteration)
+        return ppo.clip_coef
+
     def alpha(self, iteration: int) -> float:
         pome = self.cfg.pome
         if pome.alpha_schedule == "linear":
@@ -321,7 +337,7 @@ class Trainer:
             iter_scores: list[float] = []
             iter_lengths: list[int] = []
             info: dict[str, Any] = {}
-            policy_s = step_s = 0.0
+            policy_s = env_s = 0.0
             for step in range(num_steps):
                 t0 = time.perf_counter()
                 obs_t = torch.from_numpy(next_obs).to(dev, non_blocking=True)
@@ -339,7 +355,7 @@ class Trainer:
                 next_obs, _, _, _, info = self.envs.step(actions_np)
                 t2 = time.perf_counter()
                 policy_s += t1 - t0
-                step_s += t2 - t1
+                env_s += t2 - t1 - self.envs.last_step_wrapper_time_s
                 if "_episode" in info:
                     step_now = self.global_step + (step + 1) * num_envs
                     for i in np.flatnonzero(info["_episode"]):
@@ -351,14 +367,20 @@ class Trainer:
                         logger.log_episode(step_now, score, length)
                         if on_episode is not None:
                             on_episode(step_now, score, length)
-                if stop:
+                # A signal during the rollout drops it; one that lands during its last step
+                # (where the wrapper trains its model on the rollout) lets the iteration
+                # finish, so that the checkpoint holds the state of one iteration boundary.
+                if stop and step < num_steps - 1:
                     return self._interrupt(ckpt_dir, rng_at_start)
             rollout_s = time.perf_counter() - t_rollout
             self.global_step += num_steps * num_envs
             rollout = info[self.envs.info_key]
 
             t_update = time.perf_counter()
-            stats = self._update(obs_buf, actions_buf, logprobs_buf, logits_buf, rollout)
+            clip_coef = self.clip_coef(iteration)
+            stats = self._update(
+                obs_buf, actions_buf, logprobs_buf, logits_buf, rollout, clip_coef
+            )
             update_s = time.perf_counter() - t_update
             self.iteration = iteration
 
@@ -369,6 +391,7 @@ class Trainer:
                 "iteration": iteration,
                 "charts/SPS": sps,
                 "charts/learning_rate": lr,
+                "charts/clip_coef": clip_coef,
                 "charts/episodic_return": _mean_or_nan(iter_scores),
                 "charts/episodic_length": _mean_or_nan(iter_lengths),
                 **stats,
@@ -380,7 +403,7 @@ class Trainer:
                 "pome/reward_model_loss": rollout["reward_model_loss"],
                 "pome/model_train_loss": rollout["model_train_loss"],
                 "time/rollout_s": rollout_s,
-                "time/env_s": step_s - rollout["advantage_time_s"] - rollout["model_train_time_s"],
+                "time/env_s": env_s,
                 "time/policy_s": policy_s,
                 "time/advantages_s": rollout["advantage_time_s"],
                 "time/model_train_s": rollout["model_train_time_s"],
@@ -416,8 +439,9 @@ class Trainer:
         logprobs_buf: torch.Tensor,
         logits_buf: torch.Tensor,
         rollout: dict[str, Any],
+        clip_coef: float,
     ) -> dict[str, float]:
-        """The PPO update over one rollout."""
+        """The PPO update over one rollout, with the clip range ``clip_coef``."""
         cfg, ppo, dev = self.cfg, self.cfg.ppo, self.device
         batch = cfg.batch_size
         b_obs = obs_buf.reshape(batch, *obs_buf.shape[2:])
@@ -429,65 +453,36 @@ class Trainer:
         b_values = torch.from_numpy(rollout["values"]).to(dev).reshape(batch)
         b_valid = torch.from_numpy(rollout["valid"]).to(dev).reshape(batch).float()
 
-        clipfracs: list[float] = []
-        approx_kl = old_approx_kl = torch.zeros((), device=dev)
+        clipfracs: list[torch.Tensor] = []
+        approx_kl = torch.zeros((), device=dev)
         for _epoch in range(ppo.update_epochs):
             order = torch.randperm(batch, generator=self.minibatch_generator).to(dev)
             for mb_inds in order.split(cfg.minibatch_size):
                 with self.autocast():
                     logits, newvalue = self.agent(b_obs[mb_inds])
-                logits, newvalue = logits.float(), newvalue.float()
-                logp_all = torch.log_softmax(logits, dim=-1)
-                newlogprob = logp_all.gather(1, b_actions[mb_inds, None]).squeeze(1)
-                entropy = -(logp_all.exp() * logp_all).sum(-1)
-                logratio = newlogprob - b_logprobs[mb_inds]
-                ratio = logratio.exp()
-                w = b_valid[mb_inds]
-
-                with torch.no_grad():
-                    old_approx_kl = _weighted_mean(-logratio, w)
-                    approx_kl = _weighted_mean((ratio - 1) - logratio, w)
-                    clipfracs.append(
-                        float(_weighted_mean(((ratio - 1.0).abs() > ppo.clip_coef).float(), w))
-                    )
-
-                mb_adv = b_advantages[mb_inds]
-                if ppo.norm_adv:
-                    mean = _weighted_mean(mb_adv, w)
-                    var = _weighted_mean((mb_adv - mean) ** 2, w)
-                    mb_adv = (mb_adv - mean) / (var.sqrt() + 1e-8)
-
-                # Clipped surrogate l^POME (eq. pome-obj), as a loss.
-                pg_loss1 = -mb_adv * ratio
-                pg_loss2 = -mb_adv * torch.clamp(ratio, 1 - ppo.clip_coef, 1 + ppo.clip_coef)
-                pg_loss = _weighted_mean(torch.max(pg_loss1, pg_loss2), w)
-
-                # L_v(φ) = mean [Â_t + V_t − V_φ(s_t)]² (returns = Â + V).
-                mb_returns = b_returns[mb_inds]
-                if ppo.clip_vloss:
-                    v_clipped = b_values[mb_inds] + torch.clamp(
-                        newvalue - b_values[mb_inds], -ppo.clip_coef, ppo.clip_coef
-                    )
-                    v_loss = _weighted_mean(
-                        torch.max((newvalue - mb_returns) ** 2, (v_clipped - mb_returns) ** 2), w
-                    )
-                else:
-                    v_loss = pome_math.value_loss(newvalue, mb_returns, w)
-
-                # β·KL[π_old(·|s) || π_θ(·|s)].
-                old_logp = b_old_logp_all[mb_inds]
-                kl = _weighted_mean((old_logp.exp() * (old_logp - logp_all)).sum(-1), w)
-                entropy_loss = _weighted_mean(entropy, w)
-                loss = (
-                    pg_loss
-                    - ppo.ent_coef * entropy_loss
-                    + ppo.vf_coef * v_loss
-                    + (ppo.kl_coef * kl if ppo.kl_coef > 0 else 0.0)
+                terms = ppo_loss(
+                    logits,
+                    newvalue,
+                    b_actions[mb_inds],
+                    b_logprobs[mb_inds],
+                    b_old_logp_all[mb_inds],
+                    b_advantages[mb_inds],
+                    b_returns[mb_inds],
+                    b_values[mb_inds],
+                    b_valid[mb_inds],
+                    clip_coef=clip_coef,
+                    vf_coef=ppo.vf_coef,
+                    ent_coef=ppo.ent_coef,
+                    kl_coef=ppo.kl_coef,
+                    norm_adv=ppo.norm_adv,
+                    clip_vloss=ppo.clip_vloss,
                 )
                 self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
+                terms.loss.backward()
                 nn.utils.clip_grad_norm_(self.agent.parameters(), ppo.max_grad_norm)
                 self.optimizer.step()
+                clipfracs.append(terms.clipfrac)
+                approx_kl = terms.approx_kl
             if ppo.target_kl is not None and float(approx_kl) > ppo.target_kl:
                 break
 
@@ -495,14 +490,14 @@ class Trainer:
         y_pred = rollout["values"].reshape(-1)[valid]
         y_true = rollout["returns"].reshape(-1)[valid]
         return {
-            "losses/value_loss": float(v_loss.detach()),
-            "losses/policy_loss": float(pg_loss.detach()),
-            "losses/entropy": float(entropy_loss.detach()),
-            "losses/old_approx_kl": float(old_approx_kl),
-            "losses/approx_kl": float(approx_kl),
-            "losses/clipfrac": float(np.mean(clipfracs)) if clipfracs else 0.0,
+            "losses/value_loss": float(terms.value_loss.detach()),
+            "losses/policy_loss": float(terms.policy_loss.detach()),
+            "losses/entropy": float(terms.entropy.detach()),
+            "losses/old_approx_kl": float(terms.old_approx_kl),
+            "losses/approx_kl": float(terms.approx_kl),
+            "losses/clipfrac": float(torch.stack(clipfracs).mean()),
             "losses/explained_variance": explained_variance(y_pred, y_true),
-            "losses/kl_penalty": float(kl.detach()),
+            "losses/kl_penalty": float(terms.kl.detach()),
         }
 
     def close(self) -> None:

@@ -26,6 +26,18 @@ def _fmt_alpha(x: float) -> str:
     return "—" if x is None or math.isnan(x) else f"{x:.3f}"
 
 
+def format_eta(seconds: float) -> str:
+    """``12:09:07`` for a duration in seconds, ``2d 03:00:00`` over a day, ``—`` if unknown."""
+    if seconds is None or not math.isfinite(seconds) or seconds < 0:
+        return "—"
+    total = round(seconds)
+    days, rest = divmod(total, 86_400)
+    hours, rest = divmod(rest, 3_600)
+    minutes, secs = divmod(rest, 60)
+    clock = f"{hours:02d}:{minutes:02d}:{secs:02d}"
+    return f"{days}d {clock}" if days else clock
+
+
 class TrainingProgress:
     """Steps done/total, SPS, recent mean score, α and ETA, updated once per iteration."""
 
@@ -84,7 +96,7 @@ class TrainingProgress:
             eta = (self.total - step) / sps if sps and sps > 0 else float("nan")
             print(
                 f"[{self.title}] step {step:,}/{self.total:,} | {sps:,.0f} SPS | "
-                f"score {_fmt_score(score)} | α {_fmt_alpha(alpha)} | ETA {eta:,.0f}s",
+                f"score {_fmt_score(score)} | α {_fmt_alpha(alpha)} | ETA {format_eta(eta)}",
                 file=sys.stderr,
                 flush=True,
             )

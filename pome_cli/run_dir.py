@@ -23,9 +23,9 @@ CHECKPOINTS = "checkpoints"
 
 
 def default_run_dir(cfg: Config, preset: str, display: str, root: Path = Path("runs")) -> Path:
-    """``runs/<env>__<preset>__seed<k>__<time>``."""
+    """``runs/<env>__<preset>__seed<k>__<time>`` (a config file's stem for ``<preset>``)."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return root / f"{display}__{preset}__seed{cfg.seed}__{stamp}"
+    return root / f"{display}__{config_mod.source_label(preset)}__seed{cfg.seed}__{stamp}"
 
 
 def create_run_dir(path: Path, cfg: Config) -> Path:

@@ -23,6 +23,7 @@ METRIC_COLUMNS = (
     "iteration",
     "charts/SPS",
     "charts/learning_rate",
+    "charts/clip_coef",
     "charts/episodic_return",
     "charts/episodic_length",
     "losses/value_loss",

@@ -2,8 +2,10 @@
 
 Layout of a sweep directory ``DIR``:
 
-* ``DIR/<preset>/<env>/seed<k>/``: one ordinary run directory of ``pome run`` per run;
-* ``DIR/sweep.json``: the plan (presets, envs, seeds, total_timesteps, overrides) and each
+* ``DIR/<preset>/<env>/seed<k>/``: one ordinary run directory of ``pome run`` per run (a
+  config file ``exp/alpha005.yaml`` given to ``--presets`` is named by its stem, ``alpha005``);
+* ``DIR/sweep.json``: the plan (presets, envs, seeds, total_timesteps, overrides, and each
+  config file's path and resolved content, so an edited file is refused like a new plan) and each
   run's state (``pending``, ``running``, ``finished``, ``failed``, ``interrupted``), written
   atomically after every change;
 * ``DIR/logs/<preset>/<env>/seed<k>.log``: the output of every attempt of a run;
@@ -91,15 +93,21 @@ class Plan:
     seeds: tuple[int, ...]
     total_timesteps: int | None
     overrides: tuple[str, ...]
+    files: tuple[tuple[str, str, str], ...] = ()
+    """``(label, absolute path, resolved content as canonical JSON)`` of each config file."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        data: dict[str, Any] = {
             "presets": list(self.presets),
             "envs": list(self.envs),
             "seeds": list(self.seeds),
             "total_timesteps": self.total_timesteps,
             "overrides": list(self.overrides),
         }
+        if self.files:  # a plan of presets alone reads as before config files existed
+            data["files"] = {label: {"path": path, "config": json.loads(content)}
+                             for label, path, content in self.files}
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Plan:
@@ -109,6 +117,11 @@ class Plan:
             seeds=tuple(int(s) for s in data["seeds"]),
             total_timesteps=data.get("total_timesteps"),
             overrides=tuple(data.get("overrides", ())),
+            files=tuple(
+                (label, entry["path"], json.dumps(entry["config"], sort_keys=True,
+                                                  ensure_ascii=False))
+                for label, entry in data.get("files", {}).items()
+            ),
         )
 
     def identity(self) -> tuple[Any, ...]:
@@ -119,7 +132,20 @@ class Plan:
             sorted(self.seeds),
             self.total_timesteps,
             list(self.overrides),
+            sorted((label, content) for label, _, content in self.files),
         )
+
+    def changed_file(self, newer: Plan) -> str | None:
+        """``"PATH (key: a → b)"`` for a config file whose content differs in ``newer``."""
+        from pome_cli import config as config_mod
+
+        mine = {label: content for label, _, content in self.files}
+        for label, path, content in newer.files:
+            if label in mine and mine[label] != content:
+                was, now = (config_mod.from_dict(json.loads(c)) for c in (mine[label], content))
+                first = (config_mod.diff_lines(was, now) or ["?"])[0]
+                return f"{path} ({first})"
+        return None
 
     def describe(self) -> str:
         parts = [
@@ -146,6 +172,8 @@ class RunSpec:
     seed: int
     total_steps: int
     """Agent steps of the whole run (``num_iterations × batch_size`` of its config)."""
+    source: str
+    """What ``pome run --preset`` gets: the preset's name, or the config file's absolute path."""
 
     @property
     def key(self) -> str:
@@ -176,6 +204,38 @@ def check_overrides(overrides: list[str]) -> None:
             )
 
 
+def plan_sources(presets: list[str]) -> dict[str, str]:
+    """``{label: source}`` of ``--presets``: a preset by name, a config file by its stem.
+
+    Each is loaded (bad presets and files fail here); two items with one label are refused.
+    """
+    from pome_cli import config as config_mod
+
+    sources: dict[str, str] = {}
+    for item in presets:
+        config_mod.load_source(item)
+        label = config_mod.source_label(item)
+        if label in sources:
+            raise UserError(
+                f"--presets: {sources[label]} and {item} would share the run directories "
+                f"'{label}/'; rename one"
+            )
+        file = config_mod.is_config_file(item)
+        sources[label] = str(Path(item).expanduser().resolve()) if file else item
+    return sources
+
+
+def pinned_files(sources: dict[str, str]) -> tuple[tuple[str, str, str], ...]:
+    """The plan's ``files``: each config file's label, path and resolved content."""
+    from pome_cli import config as config_mod
+
+    return tuple(
+        (label, source, config_mod.resolved_content(source))
+        for label, source in sources.items()
+        if config_mod.is_config_file(source)
+    )
+
+
 def build_plan(
     presets: list[str],
     envs: list[str],
@@ -191,8 +251,7 @@ def build_plan(
     from pome_cli import config as config_mod
     from pome_cli.envs import resolve_env
 
-    for preset in presets:
-        config_mod.load_preset(preset)
+    sources = plan_sources(presets)
     check_overrides(overrides)
     if total_timesteps is not None and total_timesteps < 1:
         raise UserError(f"--total-timesteps must be >= 1, got {total_timesteps}")
@@ -204,15 +263,16 @@ def build_plan(
     if total_timesteps is not None:
         options["ppo.total_timesteps"] = total_timesteps
     runs: list[RunSpec] = []
-    for preset in presets:
+    for label, source in sources.items():
         for display, spec in specs.items():
             try:
-                cfg = config_mod.resolve(preset, overrides, {**options, "env.id": spec.name})
+                cfg = config_mod.resolve(source, overrides, {**options, "env.id": spec.name})
             except UserError as exc:
-                raise UserError(f"preset {preset} on {display}: {exc}") from None
+                raise UserError(f"preset {label} on {display}: {exc}") from None
             steps = cfg.num_iterations * cfg.batch_size
-            runs.extend(RunSpec(preset, display, spec.name, seed, steps) for seed in seeds)
-    plan = Plan(tuple(presets), tuple(specs), tuple(seeds), total_timesteps, tuple(overrides))
+            runs.extend(RunSpec(label, display, spec.name, seed, steps, source) for seed in seeds)
+    plan = Plan(tuple(sources), tuple(specs), tuple(seeds), total_timesteps, tuple(overrides),
+                pinned_files(sources))
     return plan, runs
 
 
@@ -367,7 +427,7 @@ def run_commands(spec: RunSpec, run_dir: Path, extra: list[str], overrides: list
                  total_timesteps: int | None, device: str) -> dict[str, list[str]]:
     """The ``pome run`` command lines of a run: to start it, and to resume it."""
     base = [sys.executable, "-m", "pome_cli", "run"]
-    new = [*base, "--preset", spec.preset, "--env", spec.env_id, "--seed", str(spec.seed),
+    new = [*base, "--preset", spec.source, "--env", spec.env_id, "--seed", str(spec.seed),
            "--run-dir", str(run_dir), "--device", device]
     if total_timesteps is not None:
         new += ["--total-timesteps", str(total_timesteps)]
@@ -433,6 +493,12 @@ class SweepRecord:
                 theirs = Plan.from_dict(data["plan"])
             except (KeyError, TypeError, ValueError):
                 raise UserError(f"{out / SWEEP_FILE} has no readable plan") from None
+            changed = theirs.changed_file(plan)
+            if changed is not None:
+                raise UserError(
+                    f"config file {changed} changed since the sweep in {out} started; "
+                    "restore it, or choose another --out"
+                )
             if theirs.identity() != plan.identity():
                 raise UserError(
                     f"{out} belongs to a different sweep plan ({theirs.describe()}); "

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from pome_cli import config as config_mod
-from pome_cli.checkpoint import load_checkpoint
+from pome_cli.checkpoint import load_checkpoint, remove_stale_temporaries
 from pome_cli.config import Config
 from pome_cli.errors import UserError
 from pome_cli.learner import StopFlag, Trainer, resolve_device
@@ -62,6 +62,7 @@ def resume_run(run_dir: Path, *, device: str | None = None, track: bool = False)
     path = require_run_dir(run_dir)
     final = checkpoint_path(path, "final")
     latest = checkpoint_path(path, "latest")
+    remove_stale_temporaries(latest.parent)  # left by a writer that was killed mid-write
     if final.exists():
         state = load_checkpoint(final)
         print(f"run {path} is already finished at step {state['global_step']:,} ({final})")

@@ -123,7 +123,7 @@ def test_env_stack_uses_the_ppo2_protocol(monkeypatch: pytest.MonkeyPatch):
         assert (seen["img_height"], seen["img_width"], seen["grayscale"]) == (84, 84, True)
         assert seen["stack_num"] == 4 and seen["noop_max"] == 30
         assert seen["use_fire_reset"] is True
-        assert seen["max_num_frames_per_episode"] == 108_000
+        assert seen["max_num_frames_per_episode"] == 400_000  # BreakoutNoFrameskip-v4's cap
         assert seen["episodic_life"] is False and seen["reward_clipping"] is False
         assert seen["autoreset_mode"] == AutoresetMode.SAME_STEP
         assert envs.single_observation_space.shape == (4, 84, 84)

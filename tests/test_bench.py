@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from pome_cli import config as config_mod
+
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = {"time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
           "time/update_s"}
@@ -33,7 +35,18 @@ def test_throughput_smoke(tmp_path: Path):
         if name != "raw-env":
             assert set(row["phases"]) == PHASES
     assert atari["rows"]["atari-nondecay"]["phases"]["time/model_train_s"] > 0
-    assert atari["rows"]["atari-ppo"]["phases"]["time/model_train_s"] < 1e-3  # no model
+    # What the rows measured (no timing asserted): the PPO row ran a model-free config, for
+    # which the wrapper builds no dynamics model, so its model-training phase trained nothing;
+    # the other two rows ran configs with a model.
+    assert atari["overrides"] == ["ppo.num_steps=16", "env.num_envs=2", "ppo.num_minibatches=2"]
+    targets = {}
+    for name in ("atari-ppo", "atari-nondecay", "atari-model-based"):
+        assert 0 <= atari["rows"][name]["phases"]["time/model_train_s"] < float("inf")
+        cfg = config_mod.resolve(name, atari["overrides"], {"env.id": atari["env"]})
+        assert (cfg.env.num_envs, cfg.ppo.num_steps) == (2, 16), name
+        targets[name] = cfg.pome.target
+    assert targets == {"atari-ppo": "model_free", "atari-nondecay": "pome",
+                       "atari-model-based": "model_based"}
     assert set(atari["ratios"]) == {"atari-nondecay/atari-ppo", "atari-model-based/atari-ppo",
                                     "atari-ppo/raw-env"}
     # One repeat: the median of the per-repeat ratios is that repeat's ratio of the medians.

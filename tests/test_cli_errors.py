@@ -90,7 +90,7 @@ def test_foreign_checkpoint(pome, tmp_path: Path):
 
 
 def test_incompatible_checkpoint(pome, tmp_path: Path, cartpole_run: Path):
-    state = torch.load(cartpole_run / "checkpoints" / "final.pt", weights_only=False)
+    state = torch.load(cartpole_run / "checkpoints" / "final.pt", weights_only=True)
     state["config"]["env"]["id"] = "Acrobot-v1"  # a different observation space
     other = tmp_path / "other.pt"
     torch.save(state, other)

@@ -6,6 +6,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -33,6 +34,7 @@ def test_atari_nondecay_run_then_eval(pome, tmp_path: Path):
         str(run_dir),
         "--seed",
         "3",
+        "env.max_episode_frames=400",  # games of 100 steps, so that some end in the run
     )
     assert proc.returncode == 0, proc.stderr
     assert (run_dir / "checkpoints" / "final.pt").is_file()
@@ -59,13 +61,17 @@ def test_atari_nondecay_run_then_eval(pome, tmp_path: Path):
     ):
         assert name in rows[0]
     assert float(rows[0]["pome/alpha"]) == pytest.approx(0.1)
-    assert float(rows[0]["pome/model_loss"]) > 0
-    assert (
-        read_csv(run_dir / "episodes.csv") == [] or "score" in read_csv(run_dir / "episodes.csv")[0]
-    )
+    # L_T summed over the stack: a model that copies the frames is already this close, and
+    # the old per-pixel mean (about 28,000 times smaller) could not reach the bound.
+    assert 1e-3 < float(rows[0]["pome/model_loss"]) < 1e3
+    episodes = read_csv(run_dir / "episodes.csv")
+    assert len(episodes) >= 8  # every env finished at least one 100-step game
+    for row in episodes:
+        assert float(row["score"]) % 20 == 0  # raw Seaquest points, not clipped rewards
+        assert int(row["length"]) == 100
 
     out = tmp_path / "eval.json"
-    video = tmp_path / "game.gif"
+    video = tmp_path / "game.mp4"
     proc = pome(
         "eval",
         str(run_dir / "checkpoints" / "final.pt"),
@@ -81,8 +87,42 @@ def test_atari_nondecay_run_then_eval(pome, tmp_path: Path):
     result = json.loads(out.read_text())
     assert result["episodes"] == 1 and len(result["scores"]) == 1
     assert result["env"] == "Seaquest" and result["global_step"] == 2048
-    assert result["mean_length"] > 0
-    assert video.stat().st_size > 1000
+    assert result["mean_length"] == 100
+    import imageio.v3 as iio
+
+    frames = iio.imread(video)  # (frames, H, W, 3)
+    # The emulator's RGB screen, one frame at the reset and one per step of the game.
+    assert frames.shape == (result["lengths"][0] + 1, 210, 160, 3)
+    assert np.abs(frames[..., 0].astype(int) - frames[..., 2]).max() > 30  # not grayscale
+
+
+def test_eval_score_is_the_summed_raw_reward(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """The score of a game equals the emulator's unclipped rewards summed until game over."""
+    import ale_py.vector_env
+
+    from pome_cli import config as config_mod
+    from pome_cli.checkpoint import save_checkpoint
+    from pome_cli.evaluate import evaluate_checkpoint
+    from pome_cli.learner import Trainer
+
+    cfg = config_mod.resolve("atari-ppo", ["env.num_envs=1", "env.max_episode_frames=800"],
+                             {"env.id": "Seaquest", "ppo.total_timesteps": 128})
+    trainer = Trainer(cfg)
+    ckpt = tmp_path / "c.pt"
+    save_checkpoint(ckpt, trainer.state_dict())
+    trainer.close()
+    raw: list[float] = []
+    original = ale_py.vector_env.AtariVectorEnv.step
+
+    def spy(self, actions):
+        out = original(self, actions)
+        raw.append(float(out[1][0]))
+        return out
+
+    monkeypatch.setattr(ale_py.vector_env.AtariVectorEnv, "step", spy)
+    result = evaluate_checkpoint(ckpt, episodes=1, seed=5)
+    assert result.lengths == [len(raw)] == [200]
+    assert result.scores == [sum(raw)]
 
 
 @pytest.mark.parametrize("preset", ATARI_PRESETS)
@@ -150,6 +190,33 @@ def test_cartpole_eval_deterministic_json(pome, cartpole_run: Path, tmp_path: Pa
     result = json.loads(out.read_text())
     assert result["deterministic"] is True and result["episodes"] == 3
     assert result["scores"] == [float(n) for n in result["lengths"]]  # CartPole: +1 per step
+
+
+def test_deterministic_eval_plays_the_greedy_policy(
+    cartpole_run: Path, monkeypatch: pytest.MonkeyPatch
+):
+    from pome_cli import learner
+    from pome_cli.evaluate import evaluate_checkpoint
+
+    final = cartpole_run / "checkpoints" / "final.pt"
+    greedy = evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True)
+    again = evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True)
+    assert (again.scores, again.lengths) == (greedy.scores, greedy.lengths)
+
+    def no_sampling(*args: object) -> None:
+        raise AssertionError("a deterministic evaluation sampled an action")
+
+    monkeypatch.setattr(learner, "sample_actions", no_sampling)
+    assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True).lengths == (
+        greedy.lengths
+    )
+    monkeypatch.setattr(learner, "sample_actions", lambda logits, g: (logits.argmax(-1), None))
+    assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=False).lengths == (
+        greedy.lengths
+    )
+    monkeypatch.undo()
+    sampled = evaluate_checkpoint(final, episodes=3, seed=5, deterministic=False)
+    assert sampled.deterministic is False and sampled.lengths != greedy.lengths
 
 
 @pytest.mark.slow

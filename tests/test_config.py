@@ -110,7 +110,7 @@ def test_precision_auto_means_bf16_only_on_native_bf16_hardware():
     assert resolve_precision("fp32", cpu) == "fp32"
     assert resolve_precision("bf16", cpu) == "bf16"
     assert resolve_precision("auto", cpu) == ("bf16" if native_bf16(cpu) else "fp32")
-    assert C.resolve("atari-ppo").precision == "auto"
+    assert C.resolve("atari-ppo").precision == "fp32"  # until bf16 is shown harmless on Atari
     assert C.resolve("cartpole-ppo").precision == "fp32"
     with pytest.raises(UserError, match="precision must be"):
         C.resolve("cartpole-ppo", ["precision=fp16"])

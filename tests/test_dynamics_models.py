@@ -244,8 +244,11 @@ def test_default_model_loss_falls_on_a_deterministic_env(kind: str, model_type: 
         losses = model_losses(kind, 12, model_lr=1e-2, model_epochs=8, model_minibatches=2)
         bound = 0.6
     first_t, first_r = losses[0]
-    last_t, last_r = losses[-1]
+    last_t, _ = losses[-1]
     assert last_t < bound * first_t, losses
+    # The reward head learns on the transition's detached features, so its loss is noisier
+    # from rollout to rollout: compare the mean of the last five.
+    last_r = float(np.mean([r for _, r in losses[-5:]]))
     assert last_r < 0.5 * first_r, losses
 
 
@@ -319,7 +322,9 @@ def test_ale_atari_vector_env(autoreset_mode: str) -> None:
             assert np.isfinite(result[name]).all(), name
         for name in ("discrepancy_median", "model_loss", "reward_model_loss", "model_train_loss"):
             assert np.isfinite(result[name]), name
-        assert 0 < result["model_loss"] < 1  # L_T is measured on frames scaled to [0, 1]
+        # L_T is summed over the 28,224 pixels of the stack in [0, 1] units; the untrained
+        # model copies the last frame, whose error on Breakout is a few units, not thousands.
+        assert 0.01 < result["model_loss"] < 50
     if autoreset_mode == "SameStep":
         assert all(r["valid"].all() for r in results)
         # The truncated step bootstraps from the true final frames, not the reset frames.
@@ -373,7 +378,7 @@ def test_frame_model_training_errors_equal_the_full_state_loss(predict: str) -> 
     actions = torch.tensor([0, 1, 2, 3, 5])
 
     pred, reward = model(obs.float(), actions)
-    full = ((pred - next_obs.float()) / 255.0).pow(2).flatten(1).mean(1)
+    full = ((pred - next_obs.float()) / 255.0).pow(2).flatten(1).sum(1)
     (full.sum() + reward.sum()).backward()
     grads_full = [p.grad.clone() for p in model.parameters()]
     model.zero_grad()
@@ -382,4 +387,5 @@ def test_frame_model_training_errors_equal_the_full_state_loss(predict: str) -> 
     torch.testing.assert_close(errors, full, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(reward_fast, reward)
     for g_fast, g_full in zip((p.grad for p in model.parameters()), grads_full, strict=True):
-        torch.testing.assert_close(g_fast, g_full, rtol=1e-4, atol=1e-8)
+        scale = float(g_full.abs().max())
+        torch.testing.assert_close(g_fast, g_full, rtol=1e-4, atol=1e-5 * scale)

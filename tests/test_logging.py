@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import csv
+import json
+import math
 from pathlib import Path
+from typing import Any
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from pome_cli import config as config_mod
+from pome_cli.run_dir import load_run_config
+from pome_cli.run_logger import METRIC_COLUMNS
 
 
 def test_metrics_episodes_and_tensorboard(cartpole_run: Path):
@@ -39,4 +46,48 @@ def test_track_runs_wandb_offline_without_credentials(pome, tmp_path: Path):
     assert proc.returncode == 0, proc.stderr
     offline = list((run_dir / "wandb").glob("offline-run-*"))
     assert len(offline) == 1
-    assert any(offline[0].rglob("*.wandb"))
+    files = list(offline[0].glob("*.wandb"))
+    assert len(files) == 1
+    records = read_wandb_records(files[0])
+
+    # The run: its id and name from the run directory, the resolved config of config.yaml.
+    (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
+    assert (run.run_id, run.display_name, run.project) == ("run", "run", "pome")
+    logged_config = {i.key: json.loads(i.value_json) for i in run.config.update
+                     if i.key != "_wandb"}
+    assert logged_config == config_mod.to_dict(load_run_config(run_dir))
+    assert [r.exit.exit_code for r in records if r.WhichOneof("record_type") == "exit"] == [0]
+
+    # The history: one entry per row of metrics.csv, at its global_step, with the same values
+    # (NaN metrics, such as POME's on a model-free run, are not sent to W&B).
+    history = [r.history for r in records if r.WhichOneof("record_type") == "history"]
+    with (run_dir / "metrics.csv").open() as f:
+        metrics = list(csv.DictReader(f))
+    assert [h.step.num for h in history] == [int(m["global_step"]) for m in metrics]
+    assert [h.step.num for h in history] == [512, 1024]
+    assert list(metrics[0]) == list(METRIC_COLUMNS)
+    for entry, row in zip(history, metrics, strict=True):
+        logged = {i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in entry.item}
+        assert logged["_step"] == logged["global_step"] == int(row["global_step"])
+        expected = {k: float(v) for k, v in row.items()
+                    if k not in ("global_step", "iteration") and not math.isnan(float(v))}
+        assert "pome/alpha" not in expected and "losses/value_loss" in expected
+        got = {k: v for k, v in logged.items()
+               if k not in ("_step", "_runtime", "_timestamp", "global_step", "recent_score")}
+        assert got == expected
+
+
+def read_wandb_records(path: Path) -> list[Any]:
+    """The records of a W&B ``.wandb`` transaction log, read with wandb's own reader."""
+    from wandb.proto import wandb_internal_pb2
+    from wandb.sdk.internal import datastore
+
+    store = datastore.DataStore()
+    store.open_for_scan(str(path))
+    records = []
+    while (data := store.scan_data()) is not None:
+        record = wandb_internal_pb2.Record()
+        record.ParseFromString(data)
+        records.append(record)
+    assert records, f"{path} holds no records"
+    return records

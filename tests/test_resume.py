@@ -33,16 +33,29 @@ def start(args: list[str]) -> subprocess.Popen[str]:
                             stderr=subprocess.PIPE, text=True)
 
 
-def interrupt_after(run_dir: Path, sig: int, min_rows: int = 3) -> subprocess.CompletedProcess:
+def interrupt_after(run_dir: Path, sig: int, min_rows: int = 3,
+                    wait_s: float = 120) -> subprocess.CompletedProcess:
+    """Starts a run, and signals it once its metrics.csv has more than ``min_rows`` rows.
+
+    The signal is sent only after that positive sign that the run is training (its handlers
+    are installed by then); a run that never gets there fails the test, it is not signalled.
+    """
     proc = start(["run", *SMALL, "--run-dir", str(run_dir)])
     metrics = run_dir / "metrics.csv"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if metrics.exists() and len(metrics.read_text().splitlines()) > min_rows:
-            break
-        if proc.poll() is not None:
-            pytest.fail(f"run ended before it could be interrupted: {proc.stderr.read()}")
-        time.sleep(0.05)
+    deadline = time.monotonic() + wait_s
+    try:
+        while not (metrics.exists() and len(metrics.read_text().splitlines()) > min_rows):
+            if proc.poll() is not None:
+                pytest.fail(f"run ended before it could be interrupted: {proc.stderr.read()}")
+            if time.monotonic() > deadline:
+                pytest.fail(f"the run logged no {min_rows} iterations within {wait_s:g}s, so "
+                            "it was not interrupted")
+            time.sleep(0.05)
+    except BaseException:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        raise
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)

@@ -2,26 +2,35 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
+import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from pome_cli.checkpoint import load_checkpoint
 from pome_cli.errors import UserError
 from pome_cli.sweep import (
+    LOCK_FILE,
     Plan,
     classify_exit,
     fmt_duration,
+    is_locked,
     parse_address,
     read_last_row,
     split_list,
 )
 from tests.conftest import pome_in_process, run_pome
+
+# Tests that start Ray (in this process or in a subprocess) fail alone if Ray hangs.
+pytestmark = pytest.mark.timeout(300)
 
 BUDGET = ["--total-timesteps", "1024", "--cpus-per-run", "1", "env.num_envs=2",
           "ppo.num_steps=64"]
@@ -30,10 +39,51 @@ TINY = ["--presets", "cartpole-ppo,cartpole-pome", "--envs", "CartPole-v1", "--s
 KEYS = [f"{p}/CartPole-v1/seed{s}" for p in ("cartpole-ppo", "cartpole-pome") for s in (1, 2)]
 
 
-
-
 def state(sweep_dir: Path) -> dict:
     return json.loads((sweep_dir / "sweep.json").read_text())
+
+
+def start_sweep(args: list[str]) -> subprocess.Popen[str]:
+    """``pome sweep ARGS`` as a subprocess (its own Ray), output captured."""
+    return subprocess.Popen([sys.executable, "-m", "pome_cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def end(proc: subprocess.Popen[str]) -> None:
+    """Stops a sweep subprocess a failing test leaves behind (SIGTERM, then SIGKILL)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+
+
+def wait_until(ready: Callable[[], bool], proc: subprocess.Popen[str], what: str,
+               timeout: float = 180) -> None:
+    """Returns once ``ready()``; fails the test (never goes on) if the sweep exits first or
+    ``timeout`` passes, so no signal is ever sent to a sweep that is not where it should be."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if proc.poll() is not None:
+            out, err = proc.communicate()
+            pytest.fail(f"the sweep exited ({proc.returncode}) before {what}:\n"
+                        f"{out[-2000:]}{err[-3000:]}")
+        if time.monotonic() > deadline:
+            end(proc)
+            pytest.fail(f"no sign within {timeout:.0f}s that {what}; the sweep was stopped "
+                        "rather than signalled")
+        time.sleep(0.1)
+
+
+def logged_rows(path: Path) -> int:
+    """Complete data rows of a metrics.csv (0 when it does not exist yet)."""
+    try:
+        return max(0, path.read_text().count("\n") - 1)
+    except FileNotFoundError:
+        return 0
 
 
 def mtimes(sweep_dir: Path) -> dict[str, int]:
@@ -130,7 +180,8 @@ def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
     assert pome["state"] == "failed"
     assert "Invalid learning rate: -1.0" in pome["error"]
     assert "FAILED cartpole-pome/CartPole-v1/seed1" in err
-    assert "failed: cartpole-pome/CartPole-v1/seed1: ValueError: Invalid learning rate" in out
+    (line,) = [ln for ln in out.splitlines() if "failed: cartpole-pome/CartPole-v1/seed1: " in ln]
+    assert "Invalid learning rate: -1.0" in line, out
     # Rerunning retries the failed run only.
     code, out, err = pome_in_process(*args)
     assert code == 1, out + err
@@ -140,19 +191,16 @@ def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_interrupting_the_sweep_stops_the_runs_and_a_rerun_resumes_them(tmp_path):
     pytest.importorskip("ray")
     args = ["sweep", "--presets", "cartpole-ppo", "--envs", "CartPole-v1", "--seeds", "1,2",
             "--out", str(tmp_path), "--total-timesteps", "40960", "env.num_envs=2",
             "ppo.num_steps=64", "checkpoint_every=5"]
-    proc = subprocess.Popen([sys.executable, "-m", "pome_cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        metrics = list(tmp_path.glob("*/*/seed*/metrics.csv"))
-        if len(metrics) == 2 and all(len(m.read_text().splitlines()) > 6 for m in metrics):
-            break
-        time.sleep(0.1)
+    proc = start_sweep(args)
+    metrics = [tmp_path / f"cartpole-ppo/CartPole-v1/seed{s}/metrics.csv" for s in (1, 2)]
+    wait_until(lambda: all(logged_rows(m) > 6 for m in metrics), proc,
+               "both runs logged 7 iterations")
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, out + err
@@ -169,6 +217,68 @@ def test_interrupting_the_sweep_stops_the_runs_and_a_rerun_resumes_them(tmp_path
     for key, entry in state(tmp_path)["runs"].items():
         assert (entry["state"], entry["action"], entry["attempts"]) == ("finished", "resume", 2)
         assert read_last_row(tmp_path / key / "metrics.csv")["global_step"] == "40960"
+
+
+def test_sigterm_of_the_driver_exits_143_with_every_runs_latest_written(tmp_path):
+    pytest.importorskip("ray")
+    # Runs far longer than the test (8000 iterations), without a periodic checkpoint
+    # (checkpoint_every > the iterations): a latest.pt can only come from the SIGTERM.
+    args = ["sweep", "--presets", "cartpole-ppo", "--envs", "CartPole-v1", "--seeds", "1,2",
+            "--out", str(tmp_path), "--total-timesteps", "1024000", "--cpus-per-run", "1",
+            "env.num_envs=2", "ppo.num_steps=64", "checkpoint_every=100000"]
+    keys = [f"cartpole-ppo/CartPole-v1/seed{s}" for s in (1, 2)]
+    proc = start_sweep(args)
+    try:
+        wait_until(lambda: all(logged_rows(tmp_path / k / "metrics.csv") > 0 for k in keys),
+                   proc, "both runs logged an iteration")
+        assert is_locked(tmp_path)
+        assert not any((tmp_path / k / "checkpoints" / "latest.pt").exists() for k in keys)
+        # While it runs, a second sweep on the directory is refused, in one line.
+        code, out, err = pome_in_process(*args)
+        assert code == 2, out + err
+        assert err.strip() == f"error: another 'pome sweep' is running on {tmp_path}", err
+        assert proc.poll() is None, "the refused sweep disturbed the running one"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=150)
+    finally:
+        end(proc)
+    assert proc.returncode == 143, out + err
+    assert "rerun the same command to continue" in err
+    assert not is_locked(tmp_path)
+    runs = state(tmp_path)["runs"]
+    assert sorted(runs) == keys
+    for key in keys:
+        run = tmp_path / key
+        checkpoint = load_checkpoint(run / "checkpoints" / "latest.pt")
+        assert not (run / "checkpoints" / "final.pt").exists()
+        # The checkpoint is that of the last logged iteration: nothing trained was lost.
+        last = read_last_row(run / "metrics.csv")
+        assert last is not None
+        assert checkpoint["global_step"] == int(last["global_step"]) > 0
+        assert checkpoint["iteration"] == int(last["iteration"]) < 8000
+        assert runs[key]["state"] == "interrupted", runs[key]
+        assert runs[key]["steps"] == checkpoint["global_step"]
+
+
+def test_a_locked_directory_is_refused_in_one_line(tmp_path):
+    pytest.importorskip("ray")
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    # Hold the lock as a running driver does (pome_cli.sweep.sweep_lock).
+    with (out_dir / LOCK_FILE).open("a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        lock.write("12345@elsewhere\n")
+        lock.flush()
+        assert is_locked(out_dir)
+        for extra in ([], ["--max-concurrent", "1"]):
+            code, out, err = pome_in_process("sweep", *TINY, "--out", str(out_dir), *extra)
+            assert code == 2, out + err
+            assert err.strip() == f"error: another 'pome sweep' is running on {out_dir}", err
+            assert out == ""
+        assert sorted(p.name for p in out_dir.iterdir()) == [LOCK_FILE]
+        assert (out_dir / LOCK_FILE).read_text() == "12345@elsewhere\n"
+        fcntl.flock(lock, fcntl.LOCK_UN)
+    assert not is_locked(out_dir)
 
 
 # -------------------------------------------------------------------------- dry run

@@ -38,9 +38,9 @@ def test_bf16_agent_values_match_converting_to_float32_first():
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         values = agent.get_value(obs)
         # The path before: a float32 channels-last copy, cast to bf16 by the convolution.
-        reference = agent.critic(
-            agent.trunk(obs.to(torch.float32, memory_format=torch.channels_last))
-        ).squeeze(-1)
+        conv = agent.trunk[0](obs.to(torch.float32, memory_format=torch.channels_last))
+    with torch.no_grad():  # the dense layer and the critic run in float32
+        reference = agent.critic(agent.trunk[1:](conv.float())).squeeze(-1)
     assert torch.equal(values, reference)
 
 

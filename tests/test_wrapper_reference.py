@@ -328,7 +328,8 @@ def reference(
                     break
             advantages[t, i] = total
 
-    transition_err = ((pred_next - d["next_obs"]) ** 2).mean(axis=-1)
+    # L_T = ‖s_{t+1} − T̂(s_t, a_t)‖²: the squared error summed over the state.
+    transition_err = ((pred_next - d["next_obs"]) ** 2).sum(axis=-1)
     reward_err = (pred_reward - rewards) ** 2
     return {
         "advantages": advantages,

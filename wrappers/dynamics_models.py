@@ -5,6 +5,18 @@ as a float tensor in the observation's own units (0..255 for uint8 frames, 0/1 f
 grids) and returns ``(next_obs_pred, reward_pred)``: ``T̂(s_t, a_t)`` in the same units and
 layout as the observations, and ``r̂(s_t, a_t)`` of shape ``(B,)``.
 
+The layouts each default model takes (one observation; a batch adds a leading ``B``):
+
+=============================  ===========================================================
+model                          observations
+=============================  ===========================================================
+:class:`FrameDynamicsModel`    uint8 frame stacks, channels first ``(C, H, W)`` (ale-py,
+                               ``layout="CHW"``) or channels last ``(H, W, C)`` (SB3's
+                               ``VecFrameStack``, ``layout="HWC"``)
+:class:`GridDynamicsModel`     binary grids, channels last ``(H, W, C)`` (MinAtar)
+:class:`VectorDynamicsModel`   flat vectors ``(D,)``
+=============================  ===========================================================
+
 The paper ("Implementation Details") fits the transition of Atari frames with "a
 convolutional neural network with one hidden layer": frames scaled to ``[0, 1]``, the one-hot
 action concatenated to them as input planes, a sigmoid output, and a squared error against
@@ -34,6 +46,7 @@ __all__ = [
     "SubPixelUpsample",
     "VectorDynamicsModel",
     "build_dynamics_model",
+    "detached_features",
     "observation_scale",
 ]
 
@@ -46,6 +59,18 @@ def observation_scale(space: spaces.Space) -> float:
     if isinstance(space, spaces.Box) and space.dtype == np.uint8:
         return 255.0
     return 1.0
+
+
+def detached_features(h: torch.Tensor) -> torch.Tensor:
+    """The transition network's hidden features as the reward head's input, without gradient.
+
+    The paper's unified objective carries ``c_T·L_T`` for the model and says that learning the
+    state dynamics matters more than learning the rewards; it does not say how ``r̂`` is
+    built. A reward head on the transition's hidden layer that passed its gradient back would
+    let ``L_r`` shape that layer (with ``L_T`` a per-pixel mean it did so almost alone). Here
+    ``L_r`` trains only the head: the hidden layer is the transition's, and ``r̂`` reads it.
+    """
+    return h.detach().flatten(1)
 
 
 class SubPixelUpsample(nn.Module):
@@ -97,7 +122,15 @@ class SubPixelUpsample(nn.Module):
 
 
 class FrameDynamicsModel(nn.Module):
-    """One-hidden-layer convolutional transition model for stacked frames ``(C, H, W)``.
+    """One-hidden-layer convolutional transition model for stacked frames.
+
+    Layouts: ``layout="CHW"`` (the default) takes and returns ``(B, C, H, W)`` stacks,
+    ``layout="HWC"`` takes and returns ``(B, H, W, C)`` stacks (the channels-last stacks of
+    SB3's ``VecFrameStack``); ``obs_shape`` is one observation's shape in that layout. The
+    ``"HWC"`` model permutes its input to ``(C, H, W)`` (a view), computes exactly what the
+    ``"CHW"`` model computes on the permuted stack, and permutes its prediction back; in
+    both layouts the last of the ``C`` channels is the newest frame. (Its convolutions run on
+    the permuted view; :meth:`use_channels_last` makes them take that view without a copy.)
 
     Architecture (``H = W = 84``, ``C = 4`` for Atari):
 
@@ -108,7 +141,9 @@ class FrameDynamicsModel(nn.Module):
       back to ``(K, H, W)``, computed as a sub-pixel convolution (:class:`SubPixelUpsample`:
       the same function as ``ConvTranspose2d``, a test checks it, without oneDNN's slow CPU
       path for transposed convolutions);
-    * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer;
+    * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer's features,
+      detached: the reward loss trains the head alone, so that the transition loss
+      ``c_T·L_T`` alone shapes the one hidden layer (see :func:`detached_features`);
     * a skip from the input: the frame head's output is added, before the sigmoid, to
       ``logit(f)`` of the frame ``f`` that the predicted one follows (``logit`` clamped at
       ``1e-3``), so the untrained model predicts "nothing moves" and learns the changes.
@@ -122,7 +157,7 @@ class FrameDynamicsModel(nn.Module):
     frame of ``s_{t+1}`` and copies the ``C − 1`` frames that ``s_t`` already holds through
     (frame stacking shifts them by one), so its error is all on what is unknown and the frame
     head is ``C`` times cheaper. ``predict="all"`` predicts all ``C`` frames, as a literal
-    reading of the paper would. Both return the same layout, ``(B, C, H, W)``.
+    reading of the paper would. Both return the observations' layout.
 
     The hidden convolution has no padding, so a constant action plane contributes the same
     amount at every output position: the sum of its kernel. We add that sum as an
@@ -139,17 +174,26 @@ class FrameDynamicsModel(nn.Module):
         predict: str = "newest",
         kernel_size: int = 8,
         stride: int = 4,
+        layout: str = "CHW",
     ) -> None:
         super().__init__()
         if predict not in ("newest", "all"):
             raise ValueError(f"predict must be 'newest' or 'all', got {predict!r}")
-        channels, height, width = obs_shape
+        if layout not in ("CHW", "HWC"):
+            raise ValueError(f"layout must be 'CHW' or 'HWC', got {layout!r}")
+        if layout == "CHW":
+            channels, height, width = obs_shape
+        else:
+            height, width, channels = obs_shape
         if height < kernel_size or width < kernel_size:
             raise ValueError(
                 f"frames of {height}x{width} are smaller than the {kernel_size}x{kernel_size} "
                 "kernel of the default frame model; pass a dynamics_model"
             )
         self.obs_shape = tuple(obs_shape)
+        self.layout = layout
+        self.frame_shape = (channels, height, width)
+        """One stack's shape as the convolutions see it, ``(C, H, W)``, whatever the layout."""
         self.num_actions = num_actions
         self.predict = predict
         self.input_channels = channels + num_actions
@@ -172,13 +216,22 @@ class FrameDynamicsModel(nn.Module):
         self.memory_format = torch.channels_last
         return self.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
+    def to_frames(self, obs: torch.Tensor) -> torch.Tensor:
+        """A batch in the model's layout as ``(B, C, H, W)`` (for ``"HWC"``, a permuted view)."""
+        return obs if self.layout == "CHW" else obs.permute(0, 3, 1, 2)
+
+    def from_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """``(B, C, H, W)`` frames in the model's layout, contiguous for ``"HWC"``."""
+        return frames if self.layout == "CHW" else frames.permute(0, 2, 3, 1).contiguous()
+
     def hidden_features(self, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """ReLU(conv([frames/255, one_hot(a) planes])), computed without the planes.
 
-        The 1/255 scaling is folded into the kernel (``conv(x/255, W) = conv(x, W/255)``),
-        which saves a pass over the frames.
+        ``frames`` are ``(B, C, H, W)`` in either layout (see :meth:`to_frames`). The 1/255
+        scaling is folded into the kernel (``conv(x/255, W) = conv(x, W/255)``), which saves a
+        pass over the frames.
         """
-        channels = self.obs_shape[0]
+        channels = self.frame_shape[0]
         weight = self.hidden.weight
         x = convolution_input(frames, self.memory_format)
         h = F.conv2d(x, weight[:, :channels] / 255.0, self.hidden.bias, self.hidden.stride)
@@ -188,7 +241,7 @@ class FrameDynamicsModel(nn.Module):
         return F.relu(h)
 
     def _predicted_frames(self, obs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """The frames the model predicts (``K`` of them), in ``[0, 1]``."""
+        """The frames the model predicts (``K`` of them), in ``[0, 1]``; ``(B, C, H, W)``."""
         if self.predict == "newest":
             follows = obs[:, -1:]
         else:
@@ -199,36 +252,41 @@ class FrameDynamicsModel(nn.Module):
     def forward(
         self, obs: torch.Tensor, actions: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(T̂(s, a), r̂(s, a))``: the next stack in ``obs``'s units and layout, ``(B,)``."""
+        obs = self.to_frames(obs)
         h = self.hidden_features(obs, actions)
         frames = self._predicted_frames(obs, h) * 255.0
         if self.predict == "newest":
             frames = torch.cat([obs[:, 1:], frames], dim=1)
-        reward = self.reward_head(h.flatten(1)).squeeze(-1)
-        return frames, reward
+        reward = self.reward_head(detached_features(h)).squeeze(-1)
+        return self.from_frames(frames), reward
 
     def training_errors(
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample ``L_T`` and ``r̂`` for training, without building the whole prediction.
 
-        ``L_T`` is the mean squared error over all ``C`` frames of ``s_{t+1}/255``. With
+        ``L_T = ‖s_{t+1}/255 − T̂(s_t, a_t)/255‖²``, summed over all ``C`` frames. With
         ``predict="newest"`` the copied frames' share has no gradient (and is zero wherever
-        the observations are frame stacks), so it is left out: the error of the new frame
-        over ``C``. This skips building, scaling and comparing the ``C − 1`` copied frames.
+        the observations are frame stacks), so it is left out: the squared error summed over
+        the new frame's pixels. This skips building, scaling and comparing the copied frames.
         """
+        obs, next_obs = self.to_frames(obs), self.to_frames(next_obs)
         h = self.hidden_features(obs, actions)
         predicted = self._predicted_frames(obs, h)
-        reward = self.reward_head(h.flatten(1)).squeeze(-1)
+        reward = self.reward_head(detached_features(h)).squeeze(-1)
         if self.predict == "newest":
             target = next_obs[:, -1:].float() / 255.0
-            errors = (predicted - target).pow(2).flatten(1).mean(1) / self.obs_shape[0]
         else:
-            errors = (predicted - next_obs.float() / 255.0).pow(2).flatten(1).mean(1)
+            target = next_obs.float() / 255.0
+        errors = (predicted.float() - target).pow(2).flatten(1).sum(1)
         return errors, reward
 
 
 class GridDynamicsModel(nn.Module):
-    """One-hidden-layer convolutional transition model for small ``(H, W, C)`` grids.
+    """One-hidden-layer convolutional transition model for small ``(H, W, C)`` binary grids.
+
+    Layout: channels last only, ``obs_shape = (H, W, C)``; takes and returns ``(B, H, W, C)``.
 
     MinAtar's observations are ``10×10×C`` boolean grids, channels last. The model permutes
     them to ``(C, H, W)``, concatenates the one-hot action as ``A`` constant planes, applies
@@ -236,8 +294,10 @@ class GridDynamicsModel(nn.Module):
     as many as the agent's own convolution), and predicts every cell of ``s_{t+1}`` with
     ``Conv2d(hidden_channels, C, 3, padding 1)`` plus a skip from the input, ``k_c·(s − ½)``
     with a learned ``k_c`` per channel (initially 6), then a sigmoid; the reward head is
-    ``Linear(hidden_channels·H·W, 1)``. Unlike frame stacks, no part of the next grid is known,
-    so all of it is predicted. Output layout: ``(B, H, W, C)`` in ``[0, 1]``.
+    ``Linear(hidden_channels·H·W, 1)`` on the detached hidden features (the reward loss
+    trains the head alone, as in :class:`FrameDynamicsModel`). Unlike frame stacks, no part of
+    the next grid is known, so all of it is predicted. Output layout: ``(B, H, W, C)`` in
+    ``[0, 1]``.
 
     Measured on 24,000 random-policy transitions (4 epochs on 20,000, tested on 4,000):
     held-out squared error 0.0070 (Breakout) and 0.0074 (SpaceInvaders) against 0.0128 and
@@ -267,16 +327,17 @@ class GridDynamicsModel(nn.Module):
         h = F.relu(self.hidden(torch.cat([x, planes], dim=1)))
         logits = self.grid_head(h) + self.skip_scale[None, :, None, None] * (x - 0.5)
         grid = torch.sigmoid(logits).permute(0, 2, 3, 1)
-        reward = self.reward_head(h.flatten(1)).squeeze(-1)
+        reward = self.reward_head(detached_features(h)).squeeze(-1)
         return grid, reward
 
 
 class VectorDynamicsModel(nn.Module):
-    """A small MLP transition model for flat vector observations.
+    """A small MLP transition model for flat vector observations ``(D,)`` (batches ``(B, D)``).
 
     Input: ``[s_t, one_hot(a_t)]`` (or the raw action vector for ``Box`` actions); two hidden
     layers of ``hidden_size`` with tanh; heads for the change ``s_{t+1} − s_t`` (the model
-    predicts the change, which is small and centred, and adds ``s_t`` back) and for ``r̂``.
+    predicts the change, which is small and centred, and adds ``s_t`` back) and for ``r̂``,
+    the latter on the detached hidden features (the reward loss trains the head alone).
     """
 
     def __init__(
@@ -308,10 +369,11 @@ class VectorDynamicsModel(nn.Module):
         else:
             a = actions.to(obs.dtype).reshape(obs.shape[0], -1)
         h = self.body(torch.cat([obs, a], dim=-1))
-        return obs + self.delta_head(h), self.reward_head(h).squeeze(-1)
+        return obs + self.delta_head(h), self.reward_head(detached_features(h)).squeeze(-1)
 
 
 def _is_channels_first_image(space: spaces.Box) -> bool:
+    """uint8 ``(C, H, W)`` frames: at most 16 channels first, then at least 8×8 pixels."""
     shape = space.shape
     return (
         space.dtype == np.uint8
@@ -319,6 +381,19 @@ def _is_channels_first_image(space: spaces.Box) -> bool:
         and shape[0] <= 16
         and shape[1] >= 8
         and shape[2] >= 8
+    )
+
+
+def _is_channels_last_image(space: spaces.Box) -> bool:
+    """uint8 ``(H, W, C)`` frames: at least 32×32 pixels (a MinAtar grid is 10×10), then at
+    most 16 channels."""
+    shape = space.shape
+    return (
+        space.dtype == np.uint8
+        and len(shape) == 3
+        and shape[0] >= 32
+        and shape[1] >= 32
+        and shape[2] <= 16
     )
 
 
@@ -338,8 +413,14 @@ def build_dynamics_model(
 ) -> nn.Module:
     """The default ``(r̂, T̂)`` model for one env's observation and action spaces.
 
-    * ``(C, H, W)`` uint8 frames with a ``Discrete`` action: :class:`FrameDynamicsModel`;
-    * ``(H, W, C)`` binary grids with a ``Discrete`` action: :class:`GridDynamicsModel`;
+    * ``(H, W, C)`` binary grids (bool, or ``low = 0, high = 1``) of at most 32×32 with a
+      ``Discrete`` action (MinAtar's ``(10, 10, C)``): :class:`GridDynamicsModel`;
+    * other ``(C, H, W)`` uint8 frames, ``C <= 16`` and ``H, W >= 8`` (ale-py's
+      ``(4, 84, 84)``), with a ``Discrete`` action: :class:`FrameDynamicsModel`
+      (``layout="CHW"``);
+    * other ``(H, W, C)`` uint8 frames, ``H, W >= 32`` and ``C <= 16`` (SB3's
+      ``VecFrameStack`` of ``(84, 84, 1)`` frames: ``(84, 84, 4)``), with a ``Discrete``
+      action: :class:`FrameDynamicsModel` (``layout="HWC"``);
     * 1-d ``Box`` observations with ``Discrete`` or 1-d ``Box`` actions:
       :class:`VectorDynamicsModel`.
 
@@ -370,12 +451,18 @@ def build_dynamics_model(
             f"the default image and grid dynamics models need a Discrete action space, got "
             f"{action_space}; pass a dynamics_model"
         )
+    # Binary grids first: MinAtar's (10, 10, C) grids, as bool or as 0/1 uint8 with C = 10
+    # (Seaquest), would otherwise pass for 10 channels-first frames of 10 × C pixels.
+    if _is_small_grid(observation_space):
+        return GridDynamicsModel(observation_space.shape, int(action_space.n))
     if _is_channels_first_image(observation_space):
         return FrameDynamicsModel(
             observation_space.shape, int(action_space.n), predict=frame_prediction
         )
-    if _is_small_grid(observation_space):
-        return GridDynamicsModel(observation_space.shape, int(action_space.n))
+    if _is_channels_last_image(observation_space):
+        return FrameDynamicsModel(
+            observation_space.shape, int(action_space.n), predict=frame_prediction, layout="HWC"
+        )
     raise ValueError(
         f"the default dynamics model cannot handle observations of shape "
         f"{observation_space.shape} and dtype {observation_space.dtype}; pass a dynamics_model"

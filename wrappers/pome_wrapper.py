@@ -1,14 +1,14 @@
 """POME as a Gymnasium vector-env wrapper.
 
 :class:`PomeVectorWrapper` records the transitions that pass through it, and every
-``num_steps`` steps it computes the rollout's POME advantages (see :mod:`wrappers.pome_math`
-for the equations) and trains its dynamics model on the rollout. The results arrive in
-``info[info_key]``, so any PPO loop can use them in place of its own GAE.
+``num_steps`` steps it hands the rollout to the core, :func:`wrappers.pome_core.compute_pome`
+(the POME advantages; see :mod:`wrappers.pome_math` for the equations), then to
+:class:`wrappers.model_trainer.DynamicsModelTrainer` (one update of the dynamics model). The
+results arrive in ``info[info_key]``, so any PPO loop can use them in place of its own GAE.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -19,38 +19,68 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from torch import nn
 
-from wrappers import pome_math
 from wrappers.dynamics_models import build_dynamics_model, observation_scale
+from wrappers.model_trainer import DynamicsModelTrainer
+from wrappers.pome_core import (
+    TARGETS,
+    Rollout,
+    ValueFn,
+    _check_autocast_dtype,
+    _check_non_negative,
+    _check_positive_int,
+    _check_unit_interval,
+    batched_values,
+    compute_pome,
+)
 
-__all__ = ["TARGETS", "PomeVectorWrapper"]
+__all__ = ["FORCED_ACTION_KEY", "TARGETS", "PomeVectorWrapper"]
 
-TARGETS = ("pome", "model_free", "model_based")
-"""The advantage targets the wrapper computes: POME, plain GAE, model-based PPO."""
+FORCED_ACTION_KEY = "forced_action"
+"""Info key of a per-env bool array an env may return: ``True`` where this step executed an
+action of the env's own in place of the agent's (FIRE after a lost life, as ppo2's
+``FireResetEnv`` does). Such a step is no transition of the agent: ``valid = False``."""
 
-ValueFn = Callable[[torch.Tensor], torch.Tensor]
+
+class _TrainerSetting:
+    """A wrapper attribute that lives on its trainer, or on the wrapper when it has none."""
+
+    def __init__(self, trainer_attr: str, check: Callable[[Any], Any]) -> None:
+        self.trainer_attr = trainer_attr
+        self.check = check
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.private = "_" + name
+
+    def __get__(self, obj: Any, objtype: type | None = None) -> Any:
+        if obj is None:
+            return self
+        trainer = obj.__dict__.get("trainer")
+        if trainer is not None:
+            return getattr(trainer, self.trainer_attr)
+        return obj.__dict__[self.private]
+
+    def __set__(self, obj: Any, value: Any) -> None:
+        value = self.check(value)
+        obj.__dict__[self.private] = value
+        trainer = obj.__dict__.get("trainer")
+        if trainer is not None:
+            setattr(trainer, self.trainer_attr, value)
 
 
-def _check_unit_interval(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {value}")
+def _check_grad_norm(value: float | None) -> float | None:
+    if value is not None and not value > 0:
+        raise ValueError(f"model_max_grad_norm must be > 0, got {value}")
     return value
-
-
-def _check_positive_int(name: str, value: int, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
 
 
 class PomeVectorWrapper(VectorWrapper):
     """Adds POME's model-based exploration bonus to the advantages of a vector env's rollouts.
 
-    The wrapper watches ``step()``. Every ``num_steps``-th call (counted from ``reset()``) it
-    evaluates ``value_fn`` on the rollout's states, its dynamics model ``(r̂, T̂)`` on the
-    rollout's state-action pairs, computes
+    The wrapper watches ``step()`` and records the transitions. Every ``num_steps``-th call
+    (counted from ``reset()``) it builds the rollout's :class:`~wrappers.pome_core.Rollout`
+    (``V(s_t)`` from :meth:`provide_values` or one batched pass of ``value_fn``) and hands it to
+    :func:`~wrappers.pome_core.compute_pome`, which evaluates the dynamics model ``(r̂, T̂)`` on
+    the rollout's state-action pairs and computes
 
     * ``Q_f = r_t + γ(1 − terminated_t) V(s_{t+1})`` and ``δ_t = Q_f − V(s_t)``,
     * ``Q_b = r̂(s_t, a_t) + γ(1 − terminated_t) V(T̂(s_t, a_t))``,
@@ -58,16 +88,20 @@ class PomeVectorWrapper(VectorWrapper):
     * ``δ^POME_t = δ_t + α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``,
     * ``Â_t = Σ_j (γλ)^j δ^POME_{t+j}`` within each episode, ``returns = Â_t + V(s_t)``,
 
-    then trains the dynamics model on the rollout (so a rollout's bonus comes from the model
-    as it was before it saw that rollout) and returns everything in ``info[info_key]``: a dict
+    then trains the dynamics model on the rollout with its :attr:`trainer` (a
+    :class:`~wrappers.model_trainer.DynamicsModelTrainer`; so a rollout's bonus comes from the
+    model as it was before it saw that rollout) and returns everything in ``info[info_key]``
+    (:meth:`~wrappers.pome_core.PomeResult.as_info`): a dict
     of ``(num_steps, num_envs)`` float32 arrays ``advantages``, ``returns``, ``values``,
     ``td_errors`` (δ), ``pome_td_errors`` (δ^POME), ``model_free_targets`` (Q_f),
     ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``bonuses``, ``valid`` (bool), and
     the scalars ``discrepancy_median`` (ε̄), ``alpha``, ``model_loss`` (L_T of the model that
     made the bonuses, on this rollout, before training on it), ``reward_model_loss`` (L_r,
     likewise), ``model_train_loss`` (the mean training loss of this rollout's update), and
-    the wall times ``advantage_time_s`` (value passes, model predictions and the math) and
-    ``model_train_time_s``.
+    the wall times ``advantage_time_s`` (value passes, model predictions and the math),
+    ``model_train_time_s`` and ``wrapper_time_s`` (all the wrapper's own work in the step that
+    ended the rollout: recording, both of the others, and the conversions; the same number as
+    :attr:`last_step_wrapper_time_s`).
     ``info["_" + info_key]`` is the per-env mask, all ``True`` on those steps; on the other
     steps the key is absent.
 
@@ -76,8 +110,9 @@ class PomeVectorWrapper(VectorWrapper):
     array with its ``_final_obs`` mask or as a dense array such as ale-py's
     ``AtariVectorEnv`` returns); both cut the advantage sum. Under ``NEXT_STEP`` autoreset the
     step after an episode end is the reset, not a transition: it is ``valid = False``, its
-    advantage is zero, and it is left out of the median and of model training. ``DISABLED``
-    autoreset is refused.
+    advantage is zero, and it is left out of the median and of model training. So is a step
+    whose ``info["forced_action"]`` is ``True`` for an env (the env ignored the agent's action
+    and took one of its own, e.g. FIRE after a lost life). ``DISABLED`` autoreset is refused.
 
     ``target="model_free"`` gives standard GAE (no model is built); ``target="model_based"``
     gives the paper's model-based PPO, GAE over ``δ̃_t = Q_b − V(s_t)``. Quantities a target
@@ -86,6 +121,17 @@ class PomeVectorWrapper(VectorWrapper):
     A learner that already computes ``V(s_t)`` in its policy forward pass can hand those
     numbers over with :meth:`provide_values` before each ``step()``; the wrapper then skips
     that value pass (the numbers must come from the same ``value_fn``).
+
+    Timing: after every ``step()``, :attr:`last_step_wrapper_time_s` holds the seconds that
+    call spent outside the wrapped env's ``step()``: the recording overhead on most steps,
+    everything above on the step that ends a rollout. A learner timing its env steps can
+    subtract it rather than add up the fields of ``info[info_key]``.
+
+    Attributes of a learner's interest: ``alpha`` and ``model_lr`` (may be changed between
+    rollouts), ``dynamics_model``, ``trainer`` (``None`` for ``"model_free"``),
+    ``model_optimizer`` (the trainer's, ``None`` without a trainable model), ``model_epochs``,
+    ``model_minibatches``, ``model_loss_coef``, ``model_max_grad_norm`` and ``autocast_dtype``
+    (all read from and written to the trainer), and ``rollout_step``.
 
     Example (CartPole, 4 envs, rollouts of 16 steps, a constant critic):
 
@@ -102,6 +148,8 @@ class PomeVectorWrapper(VectorWrapper):
         >>> rollout = info["pome"]
         >>> rollout["advantages"].shape, rollout["returns"].dtype, bool(info["_pome"].all())
         ((16, 4), dtype('float32'), True)
+        >>> rollout["wrapper_time_s"] == envs.last_step_wrapper_time_s > 0
+        True
         >>> envs.close()
 
     Args:
@@ -122,7 +170,9 @@ class PomeVectorWrapper(VectorWrapper):
         model_lr: Adam learning rate of the dynamics model; an attribute a learner may anneal.
         model_epochs: passes over each rollout when training the model; 0 freezes it.
         model_minibatches: minibatches per pass.
-        model_loss_coef: ``c_T``: the model is trained on ``c_T · (L_T + L_r)``.
+        model_loss_coef: ``c_T``: the model is trained on ``c_T · L_T + L_r``, where ``L_T``
+            is the squared error summed over the predicted state (in [0, 1] units) and ``L_r``
+            reaches only the reward head (the default models detach its input).
         model_max_grad_norm: clip the model's gradient norm to this, or ``None``.
         frame_prediction: for the default frame model, ``"newest"`` (predict the newest frame,
             copy the known ones through) or ``"all"``.
@@ -176,23 +226,17 @@ class PomeVectorWrapper(VectorWrapper):
         self.gamma = _check_unit_interval("gamma", gamma)
         self.gae_lambda = _check_unit_interval("gae_lambda", gae_lambda)
         self.target = target
-        self.model_epochs = _check_positive_int("model_epochs", model_epochs, minimum=0)
-        self.model_minibatches = _check_positive_int("model_minibatches", model_minibatches)
-        self.model_loss_coef = float(model_loss_coef)
-        if not math.isfinite(self.model_loss_coef) or self.model_loss_coef < 0:
-            raise ValueError(f"model_loss_coef must be >= 0, got {model_loss_coef}")
-        if model_max_grad_norm is not None and not model_max_grad_norm > 0:
-            raise ValueError(f"model_max_grad_norm must be > 0, got {model_max_grad_norm}")
+        self.trainer: DynamicsModelTrainer | None = None
+        self.model_epochs = model_epochs
+        self.model_minibatches = model_minibatches
+        self.model_loss_coef = model_loss_coef
         self.model_max_grad_norm = model_max_grad_norm
         self.value_batch_size = _check_positive_int("value_batch_size", value_batch_size)
-        if autocast_dtype not in (None, torch.bfloat16, torch.float16):
-            raise ValueError(
-                f"autocast_dtype must be None, bfloat16 or float16, got {autocast_dtype}"
-            )
         self.autocast_dtype = autocast_dtype
         self.info_key = info_key
         self.device = torch.device(device)
         self.alpha = alpha
+        self.last_step_wrapper_time_s = 0.0
 
         mode = env.metadata.get("autoreset_mode", autoreset_mode)
         if mode is None:
@@ -208,12 +252,8 @@ class PomeVectorWrapper(VectorWrapper):
             )
         self.autoreset_mode = mode
 
-        self._generator = torch.Generator()
-        self._generator.manual_seed(
-            seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
-        )
+        self._obs_scale = observation_scale(env.single_observation_space)
         self.dynamics_model: nn.Module | None = None
-        self.model_optimizer: torch.optim.Optimizer | None = None
         if target != "model_free":
             if dynamics_model is None:
                 with torch.random.fork_rng(devices=[]):
@@ -230,12 +270,25 @@ class PomeVectorWrapper(VectorWrapper):
                     f"{type(dynamics_model).__name__}"
                 )
             self.dynamics_model = dynamics_model.to(self.device)
-            if any(p.requires_grad for p in self.dynamics_model.parameters()):
-                self.model_optimizer = torch.optim.Adam(
-                    self.dynamics_model.parameters(), lr=model_lr, eps=1e-5
-                )
+            self.trainer = DynamicsModelTrainer(
+                self.dynamics_model,
+                lr=model_lr,
+                epochs=self._model_epochs,
+                minibatches=self._model_minibatches,
+                loss_coef=self._model_loss_coef,
+                max_grad_norm=self._model_max_grad_norm,
+                seed=seed,
+                autocast_dtype=self._autocast_dtype,
+                obs_scale=self._obs_scale,
+            )
+            self._generator = self.trainer.generator
+        else:
+            # Never drawn from without a model; kept so that checkpoints have one format.
+            self._generator = torch.Generator()
+            self._generator.manual_seed(
+                seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+            )
         self._model_lr = float(model_lr)
-        self._obs_scale = observation_scale(env.single_observation_space)
         self._allocate()
 
     # ------------------------------------------------------------------ public attributes
@@ -251,17 +304,38 @@ class PomeVectorWrapper(VectorWrapper):
             raise ValueError(f"alpha must be >= 0, got {value}")
         self._alpha = value
 
+    model_epochs = _TrainerSetting(
+        "epochs", lambda v: _check_positive_int("model_epochs", v, minimum=0)
+    )
+    """Passes over each rollout when training the model (0 freezes it); the trainer's."""
+    model_minibatches = _TrainerSetting(
+        "minibatches", lambda v: _check_positive_int("model_minibatches", v)
+    )
+    """Minibatches per pass; the trainer's."""
+    model_loss_coef = _TrainerSetting(
+        "loss_coef", lambda v: _check_non_negative("model_loss_coef", v)
+    )
+    """``c_T``; the trainer's."""
+    model_max_grad_norm = _TrainerSetting("max_grad_norm", _check_grad_norm)
+    """The model's gradient-norm clip, or ``None``; the trainer's."""
+    autocast_dtype = _TrainerSetting("autocast_dtype", _check_autocast_dtype)
+    """The dynamics model's autocast dtype, for its predictions and its training."""
+
     @property
     def model_lr(self) -> float:
-        """The dynamics model's learning rate; setting it updates the optimizer."""
-        return self._model_lr
+        """The dynamics model's learning rate; setting it updates the trainer's optimizer."""
+        return self.trainer.lr if self.trainer is not None else self._model_lr
 
     @model_lr.setter
     def model_lr(self, value: float) -> None:
         self._model_lr = float(value)
-        if self.model_optimizer is not None:
-            for group in self.model_optimizer.param_groups:
-                group["lr"] = self._model_lr
+        if self.trainer is not None:
+            self.trainer.lr = self._model_lr
+
+    @property
+    def model_optimizer(self) -> torch.optim.Optimizer | None:
+        """The dynamics model's optimizer (the trainer's); ``None`` without trainable model."""
+        return self.trainer.optimizer if self.trainer is not None else None
 
     @property
     def rollout_step(self) -> int:
@@ -298,10 +372,17 @@ class PomeVectorWrapper(VectorWrapper):
         return obs, info
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        """Steps the envs; on the last step of a rollout, adds ``info[info_key]``."""
+        """Steps the envs; on the last step of a rollout, adds ``info[info_key]``.
+
+        Sets :attr:`last_step_wrapper_time_s` to the seconds spent in this call outside the
+        wrapped env's ``step()``.
+        """
+        entered = time.perf_counter()
         if not self._started:
             raise RuntimeError("call reset() before step()")
+        env_started = time.perf_counter()
         obs, rewards, terminated, truncated, info = self.env.step(actions)
+        env_returned = time.perf_counter()
         self._check_info(info)
         t = self._t
         terminated = np.asarray(terminated, dtype=bool)
@@ -317,17 +398,24 @@ class PomeVectorWrapper(VectorWrapper):
             self._valid[t] = True
             if dones.any():
                 self._record_final_obs(t, dones, info)
+        if FORCED_ACTION_KEY in info:
+            self._valid[t] &= ~np.asarray(info[FORCED_ACTION_KEY], dtype=bool)
         self._obs[t + 1] = obs
         self._prev_done[:] = dones
         self._t = t + 1
+        result = None
         if self._t == self.num_steps:
             info = dict(info)
-            info[self.info_key] = self._finish_rollout()
+            info[self.info_key] = result = self._finish_rollout()
             info["_" + self.info_key] = np.ones(self.num_envs, dtype=bool)
             self._obs[0] = self._obs[self.num_steps]
             self._provided[:] = False
             self._final_obs.clear()
             self._t = 0
+        elapsed = (env_started - entered) + (time.perf_counter() - env_returned)
+        self.last_step_wrapper_time_s = elapsed
+        if result is not None:
+            result["wrapper_time_s"] = elapsed
         return obs, rewards, terminated, truncated, info
 
     # ------------------------------------------------------------------------ internals
@@ -373,55 +461,21 @@ class PomeVectorWrapper(VectorWrapper):
         for i in np.flatnonzero(dones):
             self._final_obs[(t, int(i))] = np.array(final_obs[i], copy=True)
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        if self.autocast_dtype is None:
-            return contextlib.nullcontext()
-        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
-
     def _values_of(self, obs: torch.Tensor) -> torch.Tensor:
         """``V`` of a batch of observations, in chunks of ``value_batch_size``."""
-        out = []
-        with torch.no_grad():
-            for chunk in obs.split(self.value_batch_size):
-                v = self.value_fn(chunk.float())
-                v = torch.as_tensor(v, device=self.device, dtype=torch.float32).reshape(-1)
-                if v.numel() != chunk.shape[0]:
-                    raise ValueError(
-                        f"value_fn returned {v.numel()} values for {chunk.shape[0]} observations"
-                    )
-                out.append(v)
-        return torch.cat(out) if out else torch.zeros(0, device=self.device)
+        return batched_values(self.value_fn, obs, self.value_batch_size, self.device)
 
-    def _model_evaluation(
-        self, obs: torch.Tensor, actions: torch.Tensor, true_next: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per sample: ``V(T̂(s, a))``, ``r̂(s, a)`` and ``L_T`` against the true next state.
+    def _rollout(self) -> Rollout:
+        """The recorded rollout as tensors on ``device``, with ``V(s_t)`` and ``V(s_{t+1})``.
 
-        In chunks of ``value_batch_size``, without gradients; a chunk's predicted states are
-        valued and compared while they are at hand, and never gathered for the whole rollout.
+        ``V`` comes from the provided rows and one batched pass over the rest (``s_k``
+        included), and, for truncations, from a pass over their true final observations;
+        ``obs``, ``next_obs`` and ``actions`` may share memory with the wrapper's buffers.
         """
-        assert self.dynamics_model is not None
-        values, rewards, errors = [], [], []
-        size = self.value_batch_size
-        with torch.no_grad():
-            for o, a, nxt in zip(
-                obs.split(size), actions.split(size), true_next.split(size), strict=True
-            ):
-                with self._autocast():
-                    pred, reward = self.dynamics_model(o.float(), a)
-                pred = pred.float()
-                values.append(self._values_of(pred))
-                rewards.append(reward.float().reshape(-1))
-                errors.append(self._transition_errors(pred, nxt))
-        return torch.cat(values), torch.cat(rewards), torch.cat(errors)
-
-    def _finish_rollout(self) -> dict[str, Any]:
-        started = time.perf_counter()
         k, n = self.num_steps, self.num_envs
         dev = self.device
         obs = torch.from_numpy(self._obs).to(dev)
         obs_shape = obs.shape[2:]
-        flat_obs = obs[:k].reshape(k * n, *obs_shape)
 
         # V(s_t) for t = 0..k: the provided rows, and one batched pass over the rest.
         values_all = torch.empty((k + 1, n), device=dev)
@@ -430,13 +484,9 @@ class PomeVectorWrapper(VectorWrapper):
         values_all[:k] = provided
         rows = torch.tensor(missing, device=dev)
         values_all[rows] = self._values_of(obs[rows].reshape(-1, *obs_shape)).reshape(-1, n)
-        values = values_all[:k]
 
-        rewards = torch.from_numpy(self._rewards).to(dev)
         terminated = torch.from_numpy(self._terminated).to(dev)
         truncated = torch.from_numpy(self._truncated).to(dev)
-        valid = torch.from_numpy(self._valid).to(dev)
-        validf = valid.float()
 
         # The true next state s_{t+1}: the next row, or the final observation of an episode.
         next_obs = obs[1:]
@@ -454,133 +504,47 @@ class PomeVectorWrapper(VectorWrapper):
                 next_values[t_idx[trunc_sel], e_idx[trunc_sel]] = self._values_of(
                     finals[trunc_sel]
                 )
-
-        q_f = pome_math.model_free_target(rewards, next_values, terminated, self.gamma)
-        td_errors = pome_math.td_error(q_f, values) * validf
-        nan = torch.full_like(values, float("nan"))
-        q_b, discrepancies = nan, nan
-        median = torch.tensor(float("nan"), device=dev)
-        bonuses = torch.zeros_like(values)
-        model_loss = reward_model_loss = float("nan")
-        flat_actions = (
-            torch.from_numpy(self._actions).to(dev).reshape(k * n, *self._actions.shape[2:])
+        return Rollout(
+            obs=obs[:k],
+            actions=torch.from_numpy(self._actions).to(dev),
+            rewards=torch.from_numpy(self._rewards).to(dev),
+            next_obs=next_obs,
+            terminated=terminated,
+            truncated=truncated,
+            valid=torch.from_numpy(self._valid).to(dev),
+            values=values_all[:k],
+            next_values=next_values,
         )
-        flat_next = next_obs.reshape(k * n, *obs_shape)
-        flat_valid = valid.reshape(-1)
 
-        if self.dynamics_model is not None:
-            pred_values, pred_rewards, transition_err = self._model_evaluation(
-                flat_obs, flat_actions, flat_next
-            )
-            q_b = pome_math.model_based_target(
-                pred_rewards.reshape(k, n), pred_values.reshape(k, n), terminated, self.gamma
-            )
-            discrepancies = pome_math.discrepancy(q_b, q_f) * validf
-            if bool(flat_valid.any()):
-                model_loss = float(transition_err[flat_valid].mean())
-                reward_err = (pred_rewards - rewards.reshape(-1)) ** 2
-                reward_model_loss = float(reward_err[flat_valid].mean())
+    def _train_model(self, rollout: Rollout) -> float:
+        """One update of the dynamics model on the rollout (NaN when there is none)."""
+        if self.trainer is None:
+            return float("nan")
+        return self.trainer.fit(rollout)
 
-        if self.target == "pome":
-            median = pome_math.discrepancy_median(discrepancies, valid)
-            bonuses = pome_math.exploration_bonus(discrepancies, median, td_errors, self.alpha)
-            deltas = pome_math.pome_td_error(td_errors, bonuses)
-        elif self.target == "model_based":
-            deltas = pome_math.td_error(q_b, values) * validf
-        else:
-            deltas = td_errors
-        deltas = deltas * validf
-
-        episode_continues = ~(terminated | truncated)
-        advantages = pome_math.generalized_advantages(
-            deltas, episode_continues, valid, self.gamma, self.gae_lambda
+    def _finish_rollout(self) -> dict[str, Any]:
+        """Record → :class:`Rollout` → :func:`compute_pome` → model update → the info dict."""
+        started = time.perf_counter()
+        rollout = self._rollout()
+        result = compute_pome(
+            rollout,
+            value_fn=self.value_fn,
+            dynamics_model=self.dynamics_model,
+            gamma=self.gamma,
+            gae_lambda=self.gae_lambda,
+            alpha=self.alpha,
+            target=self.target,
+            value_batch_size=self.value_batch_size,
+            autocast_dtype=self.autocast_dtype,
+            obs_scale=self._obs_scale,
         )
-        returns = pome_math.value_targets(advantages, values)
-
         train_started = time.perf_counter()
-        model_train_loss = float("nan")
-        if self.model_optimizer is not None and self.model_epochs > 0 and bool(flat_valid.any()):
-            model_train_loss = self._train_model(
-                flat_obs, flat_actions, flat_next, rewards.reshape(-1), flat_valid
-            )
-
+        result.model_train_loss = self._train_model(rollout)
         train_time = time.perf_counter() - train_started
-
-        def host(x: torch.Tensor) -> np.ndarray:
-            return x.detach().to("cpu", torch.float32).numpy()
-
-        result = {
-            "advantages": host(advantages),
-            "returns": host(returns),
-            "values": host(values),
-            "td_errors": host(td_errors),
-            "pome_td_errors": host(deltas),
-            "model_free_targets": host(q_f * validf),
-            "model_based_targets": host(q_b * validf),
-            "discrepancies": host(discrepancies),
-            "bonuses": host(bonuses),
-            "valid": self._valid.copy(),
-            "discrepancy_median": float(median),
-            "alpha": self.alpha,
-            "model_loss": model_loss,
-            "reward_model_loss": reward_model_loss,
-            "model_train_loss": model_train_loss,
-        }
-        result["model_train_time_s"] = train_time
-        result["advantage_time_s"] = time.perf_counter() - started - train_time
-        return result
-
-    def _transition_errors(self, pred_next: torch.Tensor, true_next: torch.Tensor) -> torch.Tensor:
-        """Per-sample ``L_T``: the mean squared error of ``T̂`` on observations scaled to [0, 1].
-
-        ``mean(((p − s) / scale)²) = mean((p − s)²) / scale²``; uint8 states are promoted to
-        float inside the subtraction, without a converted copy.
-        """
-        pred_next = pred_next.float()
-        if true_next.dtype == torch.bool:
-            true_next = true_next.to(pred_next.dtype)
-        squared = (pred_next - true_next).square().flatten(1).mean(dim=1)
-        return squared / (self._obs_scale * self._obs_scale)
-
-    def _train_model(
-        self,
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        next_obs: torch.Tensor,
-        rewards: torch.Tensor,
-        valid: torch.Tensor,
-    ) -> float:
-        """Adam on ``c_T · (L_T + L_r)`` over the valid transitions of the rollout."""
-        assert self.dynamics_model is not None and self.model_optimizer is not None
-        indices = valid.nonzero().squeeze(1)
-        count = indices.numel()
-        minibatch = max(1, math.ceil(count / self.model_minibatches))
-        # A model may compute its training errors more cheaply than predict-then-compare.
-        training_errors = getattr(self.dynamics_model, "training_errors", None)
-        losses = []
-        for _ in range(self.model_epochs):
-            order = indices[torch.randperm(count, generator=self._generator).to(indices.device)]
-            for mb in order.split(minibatch):
-                with self._autocast():
-                    if training_errors is not None:
-                        errors, pred_reward = training_errors(
-                            obs[mb].float(), actions[mb], next_obs[mb]
-                        )
-                    else:
-                        pred_next, pred_reward = self.dynamics_model(obs[mb].float(), actions[mb])
-                        errors = self._transition_errors(pred_next, next_obs[mb])
-                transition_loss = errors.float().mean()
-                reward_loss = (pred_reward.float().reshape(-1) - rewards[mb]).pow(2).mean()
-                loss = self.model_loss_coef * (transition_loss + reward_loss)
-                self.model_optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if self.model_max_grad_norm is not None:
-                    nn.utils.clip_grad_norm_(
-                        self.dynamics_model.parameters(), self.model_max_grad_norm
-                    )
-                self.model_optimizer.step()
-                losses.append(loss.detach())
-        return float(torch.stack(losses).mean())
+        result.model_train_time_s = train_time
+        info = result.as_info()
+        info["advantage_time_s"] = time.perf_counter() - started - train_time
+        return info
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:

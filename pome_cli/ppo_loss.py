@@ -1,0 +1,129 @@
+"""The PPO objective of the paper (eq. pome-obj) on one minibatch, as a pure function.
+
+``L = −L^clip(θ) + β·KL[π_old || π_θ] − c_ent·H[π_θ] + c_v·L_v(φ)``, every mean weighted by
+the ``valid`` mask (samples that are no transition weigh 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from wrappers import pome_math
+
+__all__ = ["PPOLoss", "ppo_loss", "weighted_mean"]
+
+
+def weighted_mean(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``Σ w·x / max(Σ w, 1)``."""
+    return (x * w).sum() / w.sum().clamp_min(1.0)
+
+
+@dataclass
+class PPOLoss:
+    """The minibatch loss and its terms (each a 0-d tensor)."""
+
+    loss: torch.Tensor
+    """The total loss that is minimised."""
+    policy_loss: torch.Tensor
+    """``−L^clip``: the weighted mean of ``max(−Â·ρ, −Â·clip(ρ, 1 ± ε))``."""
+    value_loss: torch.Tensor
+    """``L_v``: the weighted mean of ``(R − V_φ)²`` (or ppo2's clipped form)."""
+    entropy: torch.Tensor
+    """``H[π_θ]``, the weighted mean over the minibatch."""
+    kl: torch.Tensor
+    """``KL[π_old || π_θ]``, the weighted mean over the minibatch."""
+    old_approx_kl: torch.Tensor
+    """``mean(−log ρ)``, without gradient."""
+    approx_kl: torch.Tensor
+    """``mean((ρ − 1) − log ρ)``, without gradient."""
+    clipfrac: torch.Tensor
+    """Share of samples with ``|ρ − 1| > ε``, without gradient."""
+
+
+def ppo_loss(
+    logits: torch.Tensor,
+    new_values: torch.Tensor,
+    actions: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    old_log_policy: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    old_values: torch.Tensor,
+    valid: torch.Tensor,
+    *,
+    clip_coef: float,
+    vf_coef: float,
+    ent_coef: float,
+    kl_coef: float = 0.0,
+    norm_adv: bool = True,
+    clip_vloss: bool = False,
+) -> PPOLoss:
+    """The PPO loss of one minibatch, in float32.
+
+    Args:
+        logits: ``(B, A)`` policy logits of the current parameters.
+        new_values: ``(B,)`` ``V_φ(s_t)`` of the current parameters.
+        actions: ``(B,)`` the actions taken.
+        old_logprobs: ``(B,)`` ``log π_old(a_t|s_t)`` from the rollout.
+        old_log_policy: ``(B, A)`` ``log π_old(·|s_t)`` from the rollout (for the KL term).
+        advantages: ``(B,)`` ``Â_t`` (POME's or GAE's).
+        returns: ``(B,)`` ``Â_t + V_t``, the regression target of ``L_v``.
+        old_values: ``(B,)`` ``V_t`` from the rollout (for ppo2's value clipping).
+        valid: ``(B,)`` 1 for transitions, 0 for samples that are none.
+        clip_coef: the clip range ``ε`` of the ratio (and of the value, when clipped).
+        vf_coef: ``c_v``.
+        ent_coef: ``c_ent``.
+        kl_coef: ``β``.
+        norm_adv: normalise the advantages over the minibatch's valid samples.
+        clip_vloss: ppo2's clipped value loss instead of the paper's ``L_v``.
+    """
+    logits, new_values = logits.float(), new_values.float()
+    w = valid.float()
+    log_policy = torch.log_softmax(logits, dim=-1)
+    newlogprob = log_policy.gather(1, actions.long()[:, None]).squeeze(1)
+    entropy = weighted_mean(-(log_policy.exp() * log_policy).sum(-1), w)
+    logratio = newlogprob - old_logprobs
+    ratio = logratio.exp()
+
+    with torch.no_grad():
+        old_approx_kl = weighted_mean(-logratio, w)
+        approx_kl = weighted_mean((ratio - 1) - logratio, w)
+        clipfrac = weighted_mean(((ratio - 1.0).abs() > clip_coef).float(), w)
+
+    mb_advantages = advantages
+    if norm_adv:
+        mean = weighted_mean(advantages, w)
+        var = weighted_mean((advantages - mean) ** 2, w)
+        mb_advantages = (advantages - mean) / (var.sqrt() + 1e-8)
+
+    # Clipped surrogate l^POME (eq. pome-obj), as a loss.
+    pg_loss1 = -mb_advantages * ratio
+    pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)
+    policy_loss = weighted_mean(torch.max(pg_loss1, pg_loss2), w)
+
+    # L_v(φ) = mean [Â_t + V_t − V_φ(s_t)]² (returns = Â + V).
+    if clip_vloss:
+        v_clipped = old_values + torch.clamp(new_values - old_values, -clip_coef, clip_coef)
+        value_loss = weighted_mean(
+            torch.max((new_values - returns) ** 2, (v_clipped - returns) ** 2), w
+        )
+    else:
+        value_loss = pome_math.value_loss(new_values, returns, w)
+
+    # β·KL[π_old(·|s) || π_θ(·|s)].
+    kl = weighted_mean((old_log_policy.exp() * (old_log_policy - log_policy)).sum(-1), w)
+    loss = policy_loss - ent_coef * entropy + vf_coef * value_loss
+    if kl_coef > 0:
+        loss = loss + kl_coef * kl
+    return PPOLoss(
+        loss=loss,
+        policy_loss=policy_loss,
+        value_loss=value_loss,
+        entropy=entropy,
+        kl=kl,
+        old_approx_kl=old_approx_kl,
+        approx_kl=approx_kl,
+        clipfrac=clipfrac,
+    )

@@ -1,0 +1,198 @@
+"""Training POME's dynamics model ``(r̂, T̂)`` on recorded rollouts.
+
+:class:`DynamicsModelTrainer` owns the model's optimizer and the minibatch shuffling RNG and
+fits the model to one :class:`wrappers.pome_core.Rollout` at a time, after
+:func:`wrappers.pome_core.compute_pome` has used the model for that rollout's bonuses.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from wrappers.pome_core import (
+    Rollout,
+    _autocast,
+    _check_autocast_dtype,
+    _check_non_negative,
+    _check_positive_int,
+    default_obs_scale,
+    transition_errors,
+)
+
+__all__ = ["DynamicsModelTrainer"]
+
+
+class DynamicsModelTrainer:
+    """Adam on ``c_T · L_T + L_r`` over a rollout's valid transitions.
+
+    ``L_T`` is the per-sample squared error summed over the predicted state in ``[0, 1]``
+    units (:func:`wrappers.pome_core.transition_errors`) and ``L_r`` the squared error of
+    ``r̂``; both are minibatch means. A model that defines ``training_errors(obs_float,
+    actions, next_obs) -> (per-sample L_T, reward_pred)`` is trained with it instead of
+    ``forward`` (the default frame model does, to skip its copied frames).
+
+    Training runs with gradients on and outside inference mode whatever the caller's loop
+    runs in (many PPO loops step their envs inside ``torch.no_grad()`` or
+    ``torch.inference_mode()``); the rollout's tensors are cloned out of inference mode and
+    never modified.
+
+    Args:
+        model: the dynamics model, already on the rollouts' device. Without trainable
+            parameters there is no optimizer and :meth:`fit` does nothing.
+        lr: Adam's learning rate (``eps = 1e-5``); the :attr:`lr` property may anneal it.
+        epochs: passes over each rollout; 0 freezes the model.
+        minibatches: minibatches per pass.
+        loss_coef: ``c_T``.
+        max_grad_norm: clip the model's gradient norm to this, or ``None``.
+        seed: seeds the minibatch shuffling (``None``: fresh entropy).
+        autocast_dtype: run the model under ``torch.autocast`` with this dtype (bfloat16 or
+            float16); the losses stay float32. ``None``: no autocast.
+        obs_scale: what maps observations to ``[0, 1]`` in ``L_T``; ``None``: 255 for uint8
+            observations, else 1, decided per rollout (as :func:`~wrappers.compute_pome`).
+
+    Attributes:
+        model: the module trained.
+        optimizer: its Adam optimizer, or ``None`` when it has no trainable parameters.
+        generator: the CPU generator that shuffles the minibatches.
+        epochs, minibatches, loss_coef, max_grad_norm, autocast_dtype, obs_scale: as given;
+            a learner may change them between rollouts.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        lr: float = 2.5e-4,
+        epochs: int = 4,
+        minibatches: int = 4,
+        loss_coef: float = 2.0,
+        max_grad_norm: float | None = None,
+        seed: int | None = None,
+        autocast_dtype: torch.dtype | None = None,
+        obs_scale: float | None = None,
+    ) -> None:
+        if not isinstance(model, nn.Module):
+            raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be > 0, got {max_grad_norm}")
+        if obs_scale is not None and not (math.isfinite(obs_scale) and obs_scale > 0):
+            raise ValueError(f"obs_scale must be > 0, got {obs_scale}")
+        self.model = model
+        self.epochs = _check_positive_int("epochs", epochs, minimum=0)
+        self.minibatches = _check_positive_int("minibatches", minibatches)
+        self.loss_coef = _check_non_negative("loss_coef", loss_coef)
+        self.max_grad_norm = max_grad_norm
+        self.autocast_dtype = _check_autocast_dtype(autocast_dtype)
+        self.obs_scale = obs_scale
+        self.generator = torch.Generator()
+        self.generator.manual_seed(
+            seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
+        )
+        self.optimizer: torch.optim.Optimizer | None = None
+        if any(p.requires_grad for p in model.parameters()):
+            self.optimizer = torch.optim.Adam(model.parameters(), lr=lr, eps=1e-5)
+        self._lr = float(lr)
+
+    @property
+    def lr(self) -> float:
+        """The learning rate; setting it updates the optimizer."""
+        return self._lr
+
+    @lr.setter
+    def lr(self, value: float) -> None:
+        self._lr = float(value)
+        if self.optimizer is not None:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self._lr
+
+    def fit(self, rollout: Rollout) -> float:
+        """Trains the model on the rollout's valid transitions; returns the mean loss.
+
+        ``epochs`` passes, each over the valid transitions shuffled and split into
+        ``minibatches`` minibatches, one Adam step each. NaN (and no RNG draw) when
+        ``epochs == 0``, the model has no optimizer or no step is valid.
+        """
+        if self.optimizer is None or self.epochs == 0:
+            return float("nan")
+        rollout.check()
+        k, n = rollout.num_steps, rollout.num_envs
+        obs_shape = rollout.obs.shape[2:]
+        valid = rollout.valid.reshape(-1).bool()
+        if not bool(valid.any()):
+            return float("nan")
+        obs = rollout.obs.reshape(k * n, *obs_shape)
+        actions = rollout.actions.reshape(k * n, *rollout.actions.shape[2:])
+        next_obs = rollout.next_obs.reshape(k * n, *obs_shape)
+        rewards = rollout.rewards.reshape(-1).float()
+        obs_scale = self.obs_scale if self.obs_scale is not None else default_obs_scale(obs)
+        with torch.inference_mode(False), torch.enable_grad():
+            return self._train(
+                obs.clone(),
+                actions.clone(),
+                next_obs.clone(),
+                rewards.clone(),
+                valid.clone(),
+                float(obs_scale),
+            )
+
+    def _train(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        rewards: torch.Tensor,
+        valid: torch.Tensor,
+        obs_scale: float,
+    ) -> float:
+        assert self.optimizer is not None
+        model, optimizer = self.model, self.optimizer
+        indices = valid.nonzero().squeeze(1)
+        count = indices.numel()
+        minibatch = max(1, math.ceil(count / self.minibatches))
+        # A model may compute its training errors more cheaply than predict-then-compare.
+        training_errors = getattr(model, "training_errors", None)
+        losses = []
+        for _ in range(self.epochs):
+            order = indices[torch.randperm(count, generator=self.generator).to(indices.device)]
+            for mb in order.split(minibatch):
+                with _autocast(obs.device, self.autocast_dtype):
+                    if training_errors is not None:
+                        errors, pred_reward = training_errors(
+                            obs[mb].float(), actions[mb], next_obs[mb]
+                        )
+                    else:
+                        pred_next, pred_reward = model(obs[mb].float(), actions[mb])
+                        errors = transition_errors(pred_next, next_obs[mb], obs_scale)
+                transition_loss = errors.float().mean()
+                reward_loss = (pred_reward.float().reshape(-1) - rewards[mb]).pow(2).mean()
+                loss = self.loss_coef * transition_loss + reward_loss
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if self.max_grad_norm is not None:
+                    nn.utils.clip_grad_norm_(model.parameters(), self.max_grad_norm)
+                optimizer.step()
+                losses.append(loss.detach())
+        return float(torch.stack(losses).mean())
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """The model, its optimizer, the learning rate and the shuffling RNG."""
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": None if self.optimizer is None else self.optimizer.state_dict(),
+            "lr": self.lr,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restores what :meth:`state_dict` saved."""
+        self.model.load_state_dict(state["model"])
+        if self.optimizer is not None and state.get("optimizer") is not None:
+            self.optimizer.load_state_dict(state["optimizer"])
+        self.lr = state["lr"]
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,513 @@
+"""POME on one recorded rollout: a pure function from a :class:`Rollout` to a :class:`PomeResult`.
+
+:func:`compute_pome` is the rollout-level core of POME (Pan et al., AAAI 2019): given the
+rollout's transitions, the critic ``V`` and the dynamics model ``(r̂, T̂)`` as they are now, it
+evaluates the paper's quantities (see :mod:`wrappers.pome_math` for the equations) and the
+POME advantages. It holds no state and trains nothing: training the model on the rollout is
+:class:`wrappers.model_trainer.DynamicsModelTrainer`'s job, after the advantages are computed
+(so a rollout's bonus comes from the model as it was before it saw that rollout).
+
+:class:`wrappers.PomeVectorWrapper` is one recorder over this core (a Gymnasium vector-env
+wrapper); any loop that can fill a :class:`Rollout`, such as a Stable-Baselines3 callback over
+its rollout buffer, can use the core and the trainer directly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from wrappers import pome_math
+
+__all__ = [
+    "TARGETS",
+    "PomeResult",
+    "Rollout",
+    "ValueFn",
+    "batched_values",
+    "compute_pome",
+    "default_obs_scale",
+    "transition_errors",
+]
+
+TARGETS = ("pome", "model_free", "model_based")
+"""The advantage targets: POME, plain GAE, model-based PPO."""
+
+ValueFn = Callable[[torch.Tensor], torch.Tensor]
+"""``V``: float observations ``(B, *obs_shape)`` in their own units → ``(B,)`` or ``(B, 1)``."""
+
+AUTOCAST_DTYPES = (None, torch.bfloat16, torch.float16)
+
+
+# ------------------------------------------------------------------------ argument checks
+def _check_unit_interval(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value}")
+    return value
+
+
+def _check_positive_int(name: str, value: int, minimum: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _check_non_negative(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name} must be >= 0, got {value}")
+    return value
+
+
+def _check_autocast_dtype(dtype: torch.dtype | None) -> torch.dtype | None:
+    if dtype not in AUTOCAST_DTYPES:
+        raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {dtype}")
+    return dtype
+
+
+def _autocast(
+    device: torch.device, dtype: torch.dtype | None
+) -> contextlib.AbstractContextManager[Any]:
+    if dtype is None:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=dtype)
+
+
+# ------------------------------------------------------------------------------ rollout
+@dataclass
+class Rollout:
+    """One rollout as tensors on one device, time-major (``k`` steps, ``n`` envs).
+
+    Step ``t`` of env ``i`` is the transition ``(obs[t, i], actions[t, i], rewards[t, i],
+    next_obs[t, i])``. ``next_obs`` is the true ``s_{t+1}``: the final observation of an
+    episode where step ``t`` ended one (not the reset observation that follows it).
+    ``terminated`` removes the bootstrap ``γ V(s_{t+1})``; ``truncated`` keeps it; both cut
+    the advantage sum. ``valid = False`` marks a step that is no transition of the agent (the
+    reset step of ``NEXT_STEP`` autoreset, or a step whose action the env replaced): its
+    advantage is zero and it is left out of the median and of model training; its other
+    entries must still be finite numbers.
+
+    Attributes:
+        obs: ``(k, n, *obs_shape)``, the env's dtype (uint8 frames stay uint8).
+        actions: ``(k, n, *action_shape)``.
+        rewards: ``(k, n)`` float32.
+        next_obs: ``(k, n, *obs_shape)``, the true ``s_{t+1}``, final observations included.
+        terminated: ``(k, n)`` bool.
+        truncated: ``(k, n)`` bool.
+        valid: ``(k, n)`` bool.
+        values: ``(k, n)`` float32, ``V(s_t)``.
+        next_values: ``(k, n)`` float32 ``V(s_{t+1})`` if the caller has it (entries of
+            terminated steps are ignored); ``None``: :func:`compute_pome` evaluates
+            ``value_fn`` on ``next_obs``.
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    valid: torch.Tensor
+    values: torch.Tensor
+    next_values: torch.Tensor | None = None
+
+    @property
+    def num_steps(self) -> int:
+        """``k``."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def num_envs(self) -> int:
+        """``n``."""
+        return int(self.rewards.shape[1])
+
+    def check(self) -> None:
+        """Raises ``ValueError`` if the fields' shapes do not fit together."""
+        if self.rewards.dim() != 2:
+            raise ValueError(f"rewards must be (k, n), got shape {tuple(self.rewards.shape)}")
+        k, n = self.rewards.shape
+        step_fields = ["terminated", "truncated", "valid", "values"]
+        if self.next_values is not None:
+            step_fields.append("next_values")
+        for name in step_fields:
+            shape = tuple(getattr(self, name).shape)
+            if shape != (k, n):
+                raise ValueError(f"{name} must have shape {(k, n)}, got {shape}")
+        for name in ("obs", "actions", "next_obs"):
+            shape = tuple(getattr(self, name).shape)
+            if shape[:2] != (k, n):
+                raise ValueError(f"{name} must start with (k, n) = {(k, n)}, got {shape}")
+        if self.next_obs.shape != self.obs.shape:
+            raise ValueError(
+                f"next_obs has shape {tuple(self.next_obs.shape)}, obs "
+                f"{tuple(self.obs.shape)}"
+            )
+
+
+# ------------------------------------------------------------------------------- result
+@dataclass
+class PomeResult:
+    """Every quantity of one rollout under its paper name; tensors ``(k, n)`` float32.
+
+    The timing fields and ``model_train_loss`` belong to the recorder: :func:`compute_pome`
+    sets ``advantage_time_s`` to its own run time and leaves the others at their defaults,
+    for whoever then trains the model (``model_train_loss``, ``model_train_time_s``) and
+    records the rollout (``wrapper_time_s``) to fill in.
+
+    Attributes:
+        advantages: ``Â_t`` (the POME, GAE or model-based advantages, as the target says).
+        returns: ``Â_t + V(s_t)``, the value target.
+        values: ``V(s_t)``.
+        td_errors: ``δ_t = Q_f − V(s_t)``.
+        pome_td_errors: the ``δ`` the advantages sum: ``δ^POME`` for ``"pome"``, ``δ`` for
+            ``"model_free"``, ``δ̃ = Q_b − V(s_t)`` for ``"model_based"``.
+        model_free_targets: ``Q_f``.
+        model_based_targets: ``Q_b`` (NaN without a model).
+        discrepancies: ``ε_t = |Q_b − Q_f|`` (NaN without a model).
+        bonuses: ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (zero unless the target is ``"pome"``).
+        valid: bool; every quantity above is zero (or NaN) where it is ``False``.
+        discrepancy_median: ``ε̄`` (NaN unless the target is ``"pome"``).
+        alpha: ``α``.
+        model_loss: ``L_T`` of the model on this rollout's valid transitions (NaN: no model).
+        reward_model_loss: ``L_r`` likewise.
+        model_train_loss: the mean loss of the model's update on this rollout (NaN: none).
+        model_train_time_s: seconds spent training the model on this rollout.
+        advantage_time_s: seconds spent on value passes, model predictions and the math.
+        wrapper_time_s: seconds the recorder spent on this rollout in all (NaN: not recorded).
+    """
+
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    values: torch.Tensor
+    td_errors: torch.Tensor
+    pome_td_errors: torch.Tensor
+    model_free_targets: torch.Tensor
+    model_based_targets: torch.Tensor
+    discrepancies: torch.Tensor
+    bonuses: torch.Tensor
+    valid: torch.Tensor
+    discrepancy_median: float
+    alpha: float
+    model_loss: float
+    reward_model_loss: float
+    model_train_loss: float = float("nan")
+    model_train_time_s: float = 0.0
+    advantage_time_s: float = 0.0
+    wrapper_time_s: float = float("nan")
+
+    def to_numpy(self) -> dict[str, Any]:
+        """Every field: tensors as float32 (``valid``: bool) numpy arrays, scalars as floats."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "valid":
+                out[f.name] = value.detach().to("cpu", torch.bool).numpy()
+            elif isinstance(value, torch.Tensor):
+                out[f.name] = value.detach().to("cpu", torch.float32).numpy()
+            else:
+                out[f.name] = float(value)
+        return out
+
+    def as_info(self) -> dict[str, Any]:
+        """The dict :class:`wrappers.PomeVectorWrapper` puts in ``info[info_key]``.
+
+        The same keys, in the same order, and the same numbers as :meth:`to_numpy`.
+        """
+        return self.to_numpy()
+
+
+# ---------------------------------------------------------------------------- helpers
+def default_obs_scale(obs: torch.Tensor) -> float:
+    """255 for uint8 observations (frames), 1 otherwise: what maps them to ``[0, 1]``."""
+    return 255.0 if obs.dtype == torch.uint8 else 1.0
+
+
+def transition_errors(
+    pred_next: torch.Tensor, true_next: torch.Tensor, obs_scale: float
+) -> torch.Tensor:
+    """Per-sample ``L_T = ‖s_{t+1} − T̂(s_t, a_t)‖²`` on observations scaled to [0, 1].
+
+    The squared error summed over the whole state (the paper's squared norm: 28,224 pixels
+    of a 4-frame Atari stack, every cell and channel of a grid, every dimension of a
+    vector); ``Σ((p − s) / scale)² = Σ(p − s)² / scale²``. uint8 states are promoted to
+    float inside the subtraction, without a converted copy.
+    """
+    pred_next = pred_next.float()
+    if true_next.dtype == torch.bool:
+        true_next = true_next.to(pred_next.dtype)
+    squared = (pred_next - true_next).square().flatten(1).sum(dim=1)
+    return squared / (obs_scale * obs_scale)
+
+
+def batched_values(
+    value_fn: ValueFn, obs: torch.Tensor, batch_size: int, device: torch.device
+) -> torch.Tensor:
+    """``V`` of a batch of observations ``(B, *obs_shape)`` → ``(B,)`` float32 on ``device``.
+
+    ``value_fn`` gets float observations in chunks of at most ``batch_size``, under
+    ``no_grad``.
+    """
+    out = []
+    with torch.no_grad():
+        for chunk in obs.split(batch_size):
+            v = value_fn(chunk.float())
+            v = torch.as_tensor(v, device=device, dtype=torch.float32).reshape(-1)
+            if v.numel() != chunk.shape[0]:
+                raise ValueError(
+                    f"value_fn returned {v.numel()} values for {chunk.shape[0]} observations"
+                )
+            out.append(v)
+    return torch.cat(out) if out else torch.zeros(0, device=device)
+
+
+def _model_evaluation(
+    dynamics_model: nn.Module,
+    value_fn: ValueFn,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    true_next: torch.Tensor,
+    *,
+    batch_size: int,
+    autocast_dtype: torch.dtype | None,
+    obs_scale: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per sample: ``V(T̂(s, a))``, ``r̂(s, a)`` and ``L_T`` against the true next state.
+
+    In chunks of ``batch_size``, without gradients; a chunk's predicted states are valued and
+    compared while they are at hand, and never gathered for the whole rollout.
+    """
+    device = obs.device
+    values, rewards, errors = [], [], []
+    with torch.no_grad():
+        for o, a, nxt in zip(
+            obs.split(batch_size), actions.split(batch_size), true_next.split(batch_size),
+            strict=True,
+        ):
+            with _autocast(device, autocast_dtype):
+                pred, reward = dynamics_model(o.float(), a)
+            pred = pred.float()
+            values.append(batched_values(value_fn, pred, batch_size, device))
+            rewards.append(reward.float().reshape(-1))
+            errors.append(transition_errors(pred, nxt, obs_scale))
+    return torch.cat(values), torch.cat(rewards), torch.cat(errors)
+
+
+# ---------------------------------------------------------------------------- the core
+def compute_pome(
+    rollout: Rollout,
+    *,
+    value_fn: ValueFn,
+    dynamics_model: nn.Module | None,
+    gamma: float,
+    gae_lambda: float,
+    alpha: float,
+    target: str = "pome",
+    value_batch_size: int = 1024,
+    autocast_dtype: torch.dtype | None = None,
+    obs_scale: float | None = None,
+) -> PomeResult:
+    """The POME quantities and advantages of one rollout.
+
+    * ``Q_f = r_t + γ(1 − terminated_t) V(s_{t+1})`` and ``δ_t = Q_f − V(s_t)``,
+    * ``Q_b = r̂(s_t, a_t) + γ(1 − terminated_t) V(T̂(s_t, a_t))``,
+    * ``ε_t = |Q_b − Q_f|``, ``ε̄ = median(ε)`` over the rollout's valid steps,
+    * ``δ^POME_t = δ_t + α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``,
+    * ``Â_t = Σ_j (γλ)^j δ^POME_{t+j}`` within each episode, ``returns = Â_t + V(s_t)``.
+
+    ``target="model_free"`` sums ``δ`` (standard GAE), ``"model_based"`` sums
+    ``δ̃ = Q_b − V(s_t)`` (the paper's model-based PPO). With ``dynamics_model=None``
+    (allowed only for ``"model_free"``) the model's quantities are NaN; given a model, a
+    ``"model_free"`` result still reports them.
+
+    Pure: no hidden state, the inputs are not modified, the same inputs give the same
+    outputs; it runs under ``torch.no_grad()`` and trains nothing.
+
+    Args:
+        rollout: the rollout; all its tensors on one device, where everything runs.
+        value_fn: ``V``: float observations ``(B, *obs_shape)`` in the observation's own
+            units → ``(B,)`` or ``(B, 1)`` values; called on ``rollout.next_obs`` when
+            ``rollout.next_values`` is ``None`` and on the model's predicted states.
+        dynamics_model: ``forward(obs_float, actions) -> (next_obs_pred, reward_pred)`` in
+            observation units and layout, or ``None`` (``target="model_free"`` only).
+        gamma: ``γ`` in ``[0, 1]``.
+        gae_lambda: ``λ`` in ``[0, 1]``.
+        alpha: ``α >= 0``.
+        target: one of :data:`TARGETS`.
+        value_batch_size: largest batch handed to ``value_fn`` and to the model at once.
+        autocast_dtype: run the model under ``torch.autocast`` with this dtype (bfloat16 or
+            float16); everything it returns is used as float32. ``None``: no autocast.
+        obs_scale: what maps observations to ``[0, 1]`` in ``L_T``; ``None``: 255 for uint8
+            observations, else 1 (:func:`default_obs_scale`).
+
+    Raises:
+        ValueError: an argument is out of range, the target is unknown, a model-based target
+            has no model, the rollout's shapes do not fit, or ``value_fn`` returns the wrong
+            number of values.
+
+    Example (one env, three steps, a constant critic and a model that predicts "nothing
+    moves, no reward"):
+
+        >>> import torch
+        >>> from wrappers import Rollout, compute_pome
+        >>> class StandStill(torch.nn.Module):
+        ...     def forward(self, obs, actions):
+        ...         return obs, torch.zeros(len(obs))
+        >>> column = lambda *xs: torch.tensor(xs).reshape(3, 1)
+        >>> rollout = Rollout(
+        ...     obs=column(0.0, 1.0, 2.0)[..., None],        # (k=3, n=1, 1)
+        ...     actions=torch.zeros(3, 1, dtype=torch.long),
+        ...     rewards=column(1.0, 0.0, 1.0),
+        ...     next_obs=column(1.0, 2.0, 3.0)[..., None],
+        ...     terminated=column(False, False, True),
+        ...     truncated=torch.zeros(3, 1, dtype=torch.bool),
+        ...     valid=torch.ones(3, 1, dtype=torch.bool),
+        ...     values=torch.full((3, 1), 0.5))
+        >>> result = compute_pome(
+        ...     rollout, value_fn=lambda s: torch.full((len(s),), 0.5),
+        ...     dynamics_model=StandStill(), gamma=0.9, gae_lambda=1.0, alpha=0.5)
+        >>> result.td_errors.flatten()            # δ = r + γ(1 − term)V(s') − V(s)
+        tensor([ 0.9500, -0.0500,  0.5000])
+        >>> result.discrepancies.flatten(), result.discrepancy_median   # ε, ε̄
+        (tensor([1., 0., 1.]), 1.0)
+        >>> result.bonuses.flatten()              # α · clip(ε − ε̄, −|δ|, |δ|)
+        tensor([ 0.0000, -0.0250,  0.0000])
+        >>> result.advantages.flatten()           # Σ (γλ)^j δ^POME_{t+j}
+        tensor([1.2875, 0.3750, 0.5000])
+        >>> sorted(result.as_info())[:3]
+        ['advantage_time_s', 'advantages', 'alpha']
+    """
+    started = time.perf_counter()
+    if not callable(value_fn):
+        raise TypeError(f"value_fn must be callable, got {type(value_fn).__name__}")
+    if target not in TARGETS:
+        raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+    if dynamics_model is None and target != "model_free":
+        raise ValueError(f"target {target!r} needs a dynamics_model")
+    gamma = _check_unit_interval("gamma", gamma)
+    gae_lambda = _check_unit_interval("gae_lambda", gae_lambda)
+    alpha = _check_non_negative("alpha", alpha)
+    value_batch_size = _check_positive_int("value_batch_size", value_batch_size)
+    _check_autocast_dtype(autocast_dtype)
+    rollout.check()
+    if obs_scale is None:
+        obs_scale = default_obs_scale(rollout.obs)
+    with torch.no_grad():
+        result = _compute(
+            rollout,
+            value_fn=value_fn,
+            dynamics_model=dynamics_model,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            alpha=alpha,
+            target=target,
+            value_batch_size=value_batch_size,
+            autocast_dtype=autocast_dtype,
+            obs_scale=float(obs_scale),
+        )
+    result.advantage_time_s = time.perf_counter() - started
+    return result
+
+
+def _compute(
+    rollout: Rollout,
+    *,
+    value_fn: ValueFn,
+    dynamics_model: nn.Module | None,
+    gamma: float,
+    gae_lambda: float,
+    alpha: float,
+    target: str,
+    value_batch_size: int,
+    autocast_dtype: torch.dtype | None,
+    obs_scale: float,
+) -> PomeResult:
+    k, n = rollout.num_steps, rollout.num_envs
+    dev = rollout.obs.device
+    obs_shape = rollout.obs.shape[2:]
+    values = rollout.values.to(dev, torch.float32).clone()
+    rewards = rollout.rewards.to(dev, torch.float32)
+    terminated = rollout.terminated.to(dev, torch.bool)
+    truncated = rollout.truncated.to(dev, torch.bool)
+    valid = rollout.valid.to(dev, torch.bool).clone()
+    validf = valid.float()
+
+    # V(s_{t+1}) of the true next state; a terminal state has none.
+    if rollout.next_values is None:
+        flat_next_obs = rollout.next_obs.reshape(k * n, *obs_shape)
+        next_values = batched_values(value_fn, flat_next_obs, value_batch_size, dev)
+        next_values = next_values.reshape(k, n)
+    else:
+        next_values = rollout.next_values.to(dev, torch.float32)
+    next_values = next_values.masked_fill(terminated, 0.0)
+
+    q_f = pome_math.model_free_target(rewards, next_values, terminated, gamma)
+    td_errors = pome_math.td_error(q_f, values) * validf
+    nan = torch.full_like(values, float("nan"))
+    q_b, discrepancies = nan, nan
+    median = torch.tensor(float("nan"), device=dev)
+    bonuses = torch.zeros_like(values)
+    model_loss = reward_model_loss = float("nan")
+
+    if dynamics_model is not None:
+        flat_valid = valid.reshape(-1)
+        pred_values, pred_rewards, transition_err = _model_evaluation(
+            dynamics_model,
+            value_fn,
+            rollout.obs.reshape(k * n, *obs_shape),
+            rollout.actions.reshape(k * n, *rollout.actions.shape[2:]),
+            rollout.next_obs.reshape(k * n, *obs_shape),
+            batch_size=value_batch_size,
+            autocast_dtype=autocast_dtype,
+            obs_scale=obs_scale,
+        )
+        q_b = pome_math.model_based_target(
+            pred_rewards.reshape(k, n), pred_values.reshape(k, n), terminated, gamma
+        )
+        discrepancies = pome_math.discrepancy(q_b, q_f) * validf
+        if bool(flat_valid.any()):
+            model_loss = float(transition_err[flat_valid].mean())
+            reward_err = (pred_rewards - rewards.reshape(-1)) ** 2
+            reward_model_loss = float(reward_err[flat_valid].mean())
+
+    if target == "pome":
+        median = pome_math.discrepancy_median(discrepancies, valid)
+        bonuses = pome_math.exploration_bonus(discrepancies, median, td_errors, alpha)
+        deltas = pome_math.pome_td_error(td_errors, bonuses)
+    elif target == "model_based":
+        deltas = pome_math.td_error(q_b, values) * validf
+    else:
+        deltas = td_errors
+    deltas = deltas * validf
+
+    episode_continues = ~(terminated | truncated)
+    advantages = pome_math.generalized_advantages(
+        deltas, episode_continues, valid, gamma, gae_lambda
+    )
+    returns = pome_math.value_targets(advantages, values)
+    return PomeResult(
+        advantages=advantages,
+        returns=returns,
+        values=values,
+        td_errors=td_errors,
+        pome_td_errors=deltas,
+        model_free_targets=q_f * validf,
+        model_based_targets=q_b * validf,
+        discrepancies=discrepancies,
+        bonuses=bonuses,
+        valid=valid,
+        discrepancy_median=float(median),
+        alpha=alpha,
+        model_loss=model_loss,
+        reward_model_loss=reward_model_loss,
+    )
