@@ -71,7 +71,10 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, st
     return rows(run_dir / "metrics.csv")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+# SIGINT and SIGTERM share one handler: SIGTERM (what schedulers send) in the default suite.
+@pytest.mark.parametrize(
+    "sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM]
+)
 def test_interrupt_then_resume_continues_the_schedules(pome, tmp_path, uninterrupted, sig):
     run_dir = tmp_path / "run"
     proc = interrupt_after(run_dir, sig)
