@@ -146,6 +146,7 @@ def test_game_names(name: str, rom: str):
     assert resolve_env(name).family == "atari"
 
 
+@pytest.mark.slow
 def test_every_paper_game_builds():
     for game in paper_games():
         spec = resolve_env(game)

@@ -125,7 +125,13 @@ def test_eval_score_is_the_summed_raw_reward(tmp_path: Path, monkeypatch: pytest
     assert result.scores == [sum(raw)]
 
 
-@pytest.mark.parametrize("preset", ATARI_PRESETS)
+# The main job and the baseline in the default suite; every preset's config is also checked
+# in-process by tests/test_fidelity.py::test_paper_presets_use_the_ppo2_protocol.
+@pytest.mark.parametrize(
+    "preset",
+    [p if p in ("atari-ppo", "atari-nondecay") else pytest.param(p, marks=pytest.mark.slow)
+     for p in ATARI_PRESETS],
+)
 def test_atari_presets_dry_run(pome, preset: str, tmp_path: Path):
     proc = pome("run", "--preset", preset, "--env", "Breakout", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
