@@ -75,15 +75,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise UserError(f"checkpoint is not a file: {path}")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        if "weights only" in str(exc).lower() or "weights_only" in str(exc):
+    except Exception as exc:  # torch raises many types for a damaged file
+        unsafe = isinstance(exc, pickle.UnpicklingError) and (
+            "weights only" in str(exc).lower() or "weights_only" in str(exc)
+        )
+        if unsafe:
             raise UserError(
                 f"refusing to load {path}: it holds objects other than tensors and plain data "
                 "(unpickling them could run code); pome checkpoints never do"
             ) from None
-        reason = " ".join(str(exc).split())[:160]
-        raise UserError(f"checkpoint {path} is corrupt or truncated ({reason})") from None
-    except Exception as exc:  # torch raises many types for a damaged file
         reason = " ".join(str(exc).split())[:160]
         raise UserError(f"checkpoint {path} is corrupt or truncated ({reason})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:

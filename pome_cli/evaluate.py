@@ -70,8 +70,7 @@ def grid_to_rgb(grid: np.ndarray, scale: int = 16) -> np.ndarray:
 
 
 def _frame(family: str, obs: np.ndarray, envs: Any) -> np.ndarray | None:
-    if family == "atari":
-        return None  # recorded from the screen copy, see evaluate_checkpoint
+    """The video frame of env 0 for MinAtar and Gymnasium envs (Atari records its screen copy)."""
     if family == "minatar":
         return grid_to_rgb(np.asarray(obs[0], dtype=bool))
     try:
@@ -132,13 +131,12 @@ def evaluate_checkpoint(
         recording = video_frames is not None
 
         def record(frame: np.ndarray | None) -> None:
-            if recording and frame is not None:
+            if frame is not None:
                 video_frames.append(frame)  # type: ignore[union-attr]
 
-        if screen is not None:
-            record(screen.reset(seed=seed)[0][0, -1])
-        else:
-            record(_frame(spec.family, obs, envs))
+        if recording:
+            record(screen.reset(seed=seed)[0][0, -1] if screen is not None
+                   else _frame(spec.family, obs, envs))
         while (done_count < quota).any():
             with torch.no_grad():
                 logits, _ = agent(torch.from_numpy(obs).to(device))

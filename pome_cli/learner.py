@@ -139,22 +139,19 @@ class Trainer:
         self.raw_envs, self.spec = make_envs(cfg.env)
         single_obs = self.raw_envs.single_observation_space
         single_act = self.raw_envs.single_action_space
+        # The agent and the wrapper's default model refuse spaces they cannot handle.
         try:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(cfg.seed)
                 agent = build_agent(single_obs, single_act)
-        except ValueError as exc:
-            self.raw_envs.close()
-            raise UserError(f"{self.spec.display}: {exc}") from None
-        self.agent: ActorCritic = agent.to(self.device)
-        if cfg.channels_last and len(single_obs.shape) == 3:
-            self.agent.use_channels_last()
-        self.precision = resolve_precision(cfg.precision, self.device)
-        self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
-        self.optimizer = torch.optim.Adam(
-            self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
-        )
-        try:
+            self.agent: ActorCritic = agent.to(self.device)
+            if cfg.channels_last and len(single_obs.shape) == 3:
+                self.agent.use_channels_last()
+            self.precision = resolve_precision(cfg.precision, self.device)
+            self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
+            self.optimizer = torch.optim.Adam(
+                self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
+            )
             self.envs = self._wrap(cfg)
         except ValueError as exc:
             self.raw_envs.close()

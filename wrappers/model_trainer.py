@@ -18,6 +18,7 @@ from wrappers.pome_core import (
     Rollout,
     _autocast,
     _check_autocast_dtype,
+    _check_grad_norm,
     _check_non_negative,
     _check_positive_int,
     default_obs_scale,
@@ -78,15 +79,13 @@ class DynamicsModelTrainer:
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
-        if max_grad_norm is not None and not max_grad_norm > 0:
-            raise ValueError(f"max_grad_norm must be > 0, got {max_grad_norm}")
         if obs_scale is not None and not (math.isfinite(obs_scale) and obs_scale > 0):
             raise ValueError(f"obs_scale must be > 0, got {obs_scale}")
         self.model = model
         self.epochs = _check_positive_int("epochs", epochs, minimum=0)
         self.minibatches = _check_positive_int("minibatches", minibatches)
         self.loss_coef = _check_non_negative("loss_coef", loss_coef)
-        self.max_grad_norm = max_grad_norm
+        self.max_grad_norm = _check_grad_norm("max_grad_norm", max_grad_norm)
         self.autocast_dtype = _check_autocast_dtype(autocast_dtype)
         self.obs_scale = obs_scale
         self.generator = torch.Generator()
@@ -131,14 +130,13 @@ class DynamicsModelTrainer:
         rewards = rollout.rewards.reshape(-1).float()
         obs_scale = self.obs_scale if self.obs_scale is not None else default_obs_scale(obs)
         with torch.inference_mode(False), torch.enable_grad():
-            return self._train(
-                obs.clone(),
-                actions.clone(),
-                next_obs.clone(),
-                rewards.clone(),
-                valid.clone(),
-                float(obs_scale),
+            # Tensors made under the caller's inference mode cannot enter autograd: copies of
+            # those only (a rollout of frames is tens of MB).
+            obs, actions, next_obs, rewards, valid = (
+                t.clone() if t.is_inference() else t
+                for t in (obs, actions, next_obs, rewards, valid)
             )
+            return self._train(obs, actions, next_obs, rewards, valid, float(obs_scale))
 
     def _train(
         self,

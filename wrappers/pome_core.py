@@ -70,6 +70,12 @@ def _check_non_negative(name: str, value: float) -> float:
     return value
 
 
+def _check_grad_norm(name: str, value: float | None) -> float | None:
+    if value is not None and not value > 0:
+        raise ValueError(f"{name} must be > 0, got {value}")
+    return value
+
+
 def _check_autocast_dtype(dtype: torch.dtype | None) -> torch.dtype | None:
     if dtype not in AUTOCAST_DTYPES:
         raise ValueError(f"autocast_dtype must be None, bfloat16 or float16, got {dtype}")

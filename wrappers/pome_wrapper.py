@@ -26,6 +26,7 @@ from wrappers.pome_core import (
     Rollout,
     ValueFn,
     _check_autocast_dtype,
+    _check_grad_norm,
     _check_non_negative,
     _check_positive_int,
     _check_unit_interval,
@@ -65,12 +66,6 @@ class _TrainerSetting:
         trainer = obj.__dict__.get("trainer")
         if trainer is not None:
             setattr(trainer, self.trainer_attr, value)
-
-
-def _check_grad_norm(value: float | None) -> float | None:
-    if value is not None and not value > 0:
-        raise ValueError(f"model_max_grad_norm must be > 0, got {value}")
-    return value
 
 
 class PomeVectorWrapper(VectorWrapper):
@@ -316,7 +311,9 @@ class PomeVectorWrapper(VectorWrapper):
         "loss_coef", lambda v: _check_non_negative("model_loss_coef", v)
     )
     """``c_T``; the trainer's."""
-    model_max_grad_norm = _TrainerSetting("max_grad_norm", _check_grad_norm)
+    model_max_grad_norm = _TrainerSetting(
+        "max_grad_norm", lambda v: _check_grad_norm("model_max_grad_norm", v)
+    )
     """The model's gradient-norm clip, or ``None``; the trainer's."""
     autocast_dtype = _TrainerSetting("autocast_dtype", _check_autocast_dtype)
     """The dynamics model's autocast dtype, for its predictions and its training."""
@@ -377,10 +374,8 @@ class PomeVectorWrapper(VectorWrapper):
         Sets :attr:`last_step_wrapper_time_s` to the seconds spent in this call outside the
         wrapped env's ``step()``.
         """
-        entered = time.perf_counter()
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        env_started = time.perf_counter()
         obs, rewards, terminated, truncated, info = self.env.step(actions)
         env_returned = time.perf_counter()
         self._check_info(info)
@@ -412,7 +407,7 @@ class PomeVectorWrapper(VectorWrapper):
             self._provided[:] = False
             self._final_obs.clear()
             self._t = 0
-        elapsed = (env_started - entered) + (time.perf_counter() - env_returned)
+        elapsed = time.perf_counter() - env_returned
         self.last_step_wrapper_time_s = elapsed
         if result is not None:
             result["wrapper_time_s"] = elapsed
@@ -489,9 +484,9 @@ class PomeVectorWrapper(VectorWrapper):
         truncated = torch.from_numpy(self._truncated).to(dev)
 
         # The true next state s_{t+1}: the next row, or the final observation of an episode.
+        # (compute_pome zeroes V(s_{t+1}) of terminated steps.)
         next_obs = obs[1:]
         next_values = values_all[1:].clone()
-        next_values[terminated] = 0.0
         if self._final_obs:
             next_obs = next_obs.clone()
             keys = list(self._final_obs)

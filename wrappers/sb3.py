@@ -479,7 +479,7 @@ class PomeCallback(BaseCallback):
             next_obs[t, i] = final
             if self._truncated[t, i]:
                 truncated_keys.append((t, i))
-        next_values[self._terminated] = 0.0
+        # compute_pome zeroes V(s_{t+1}) of terminated steps.
         if truncated_keys:
             finals = np.stack([self._final_obs[key] for key in truncated_keys])
             v = self._values_np(finals)
