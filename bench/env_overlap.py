@@ -32,8 +32,8 @@ import numpy as np
 import torch
 from ale_py.vector_env import AtariVectorEnv
 
-from pome_cli.agents import build_agent
-from pome_cli.learner import native_bf16, sample_actions
+from pome_cli.learning.agents import build_agent
+from pome_cli.learning.learner import native_bf16, sample_actions
 
 
 def make_env(num_envs: int, threads: int) -> AtariVectorEnv:

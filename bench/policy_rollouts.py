@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pome_cli import config as config_mod
-from pome_cli.agents import ActorCritic, build_agent
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.config import Config
-from pome_cli.envs import make_envs
-from pome_cli.learner import sample_actions
+from pome_cli.envs.factory import make_envs
+from pome_cli.learning.agents import ActorCritic, build_agent
+from pome_cli.learning.learner import sample_actions
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.config import Config
 
 
 @dataclass

@@ -1,10 +1,11 @@
 """Where one training iteration's CPU time goes, operator by operator, phase by phase.
 
-For each preset and game a :class:`pome_cli.learner.Trainer` is built from
-``pome_cli.config.resolve(preset, overrides, {"env.id": game, ...})``, trains one warm-up
+For each preset and game a :class:`pome_cli.learning.learner.Trainer` is built from
+``pome_cli.runs.config.resolve(preset, overrides, {"env.id": game, ...})``, trains one warm-up
 iteration, then one more under ``torch.profiler.profile(activities=[CPU], record_shapes=True)``.
 No library code is modified: the phases are marked from the outside by wrapping instance
-methods (and ``wrappers.pome_core._model_evaluation``, ``pome_cli.learner.save_checkpoint``,
+methods (and ``wrappers.pome_core._model_evaluation``,
+``pome_cli.learning.learner.save_checkpoint``,
 restored afterwards) in ``torch.profiler.record_function("phase/...")`` ranges:
 
 * ``phase/env``: the raw vector env's ``step`` (ALE; its work is outside torch's operators);
@@ -90,7 +91,7 @@ def labelled(name: str, method: Callable[..., Any]) -> Callable[..., Any]:
 @contextlib.contextmanager
 def phase_labels(trainer: Any) -> Iterator[None]:
     """Marks the phases of ``trainer``'s iterations (see the module docstring); undoes it."""
-    import pome_cli.learner as learner_mod
+    import pome_cli.learning.learner as learner_mod
     from wrappers import pome_core
 
     wrapper = trainer.envs
@@ -223,9 +224,9 @@ def summarise(events: Any, top: int, iteration_ms: float) -> dict[str, Any]:
 
 def profile_one(preset: str, env: str, args: argparse.Namespace) -> dict[str, Any]:
     """Builds the trainer, trains a warm-up iteration, profiles the next one."""
-    from pome_cli import config as config_mod
-    from pome_cli.learner import Trainer
-    from pome_cli.run_logger import RunLogger
+    from pome_cli.learning.learner import Trainer
+    from pome_cli.runs import config as config_mod
+    from pome_cli.runs.run_logger import RunLogger
 
     overrides = list(args.override) + (SMOKE_OVERRIDES if args.smoke else [])
     options: dict[str, Any] = {"env.id": env, "device": "cpu", "torch_threads": args.threads}

@@ -60,9 +60,9 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
     """Trains ``warmup + iterations`` iterations of a preset; times the last ``iterations``."""
     import tempfile
 
-    from pome_cli import config as config_mod
-    from pome_cli.learner import Trainer
-    from pome_cli.run_logger import RunLogger
+    from pome_cli.learning.learner import Trainer
+    from pome_cli.runs import config as config_mod
+    from pome_cli.runs.run_logger import RunLogger
 
     cfg = config_mod.resolve(preset, overrides, {"env.id": env, "device": device})
     trainer = Trainer(cfg)
@@ -87,8 +87,8 @@ def worker_raw_env(preset: str, env: str, steps: int, overrides: list[str]) -> d
     """Random actions through the learner's env stack (no policy, no wrapper)."""
     import numpy as np
 
-    from pome_cli import config as config_mod
-    from pome_cli.envs import make_envs
+    from pome_cli.envs.factory import make_envs
+    from pome_cli.runs import config as config_mod
 
     cfg = config_mod.resolve(preset, overrides, {"env.id": env})
     envs, _ = make_envs(cfg.env)
@@ -119,7 +119,7 @@ def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str,
         from stable_baselines3.common.vec_env import VecFrameStack
     except ImportError as exc:
         return {"skipped": f"stable-baselines3 not installed ({exc.name})"}
-    from pome_cli.envs import atari_rom_id
+    from pome_cli.envs.factory import atari_rom_id
 
     gym.register_envs(ale_py)
     rom = atari_rom_id(env) or env

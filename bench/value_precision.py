@@ -35,9 +35,9 @@ import torch
 from machine import machine_info  # bench/machine.py, beside this script
 from policy_rollouts import load_policy
 
-from pome_cli.agents import ActorCritic
-from pome_cli.envs import make_envs
-from pome_cli.learner import sample_actions
+from pome_cli.envs.factory import make_envs
+from pome_cli.learning.agents import ActorCritic
+from pome_cli.learning.learner import sample_actions
 from wrappers import PomeVectorWrapper
 from wrappers.tensor_layout import convolution_input
 

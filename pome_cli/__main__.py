@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pome_cli.cli import main
+from pome_cli.cli.app import main
 
 if __name__ == "__main__":
     main()

@@ -1,38 +1,12 @@
-"""Shared helpers for the tests."""
+"""Shared fixtures for the tests (the helpers themselves live in ``tests.helpers``)."""
 
 from __future__ import annotations
 
-import contextlib
-import io
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_pome(
-    *args: str,
-    timeout: float = 240,
-    env: dict[str, str] | None = None,
-    unset: tuple[str, ...] = (),
-    cwd: Path | None = None,
-) -> subprocess.CompletedProcess[str]:
-    """Runs ``python -m pome_cli ARGS`` and returns the finished process (text output)."""
-    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
-    for name in unset:
-        full_env.pop(name, None)
-    return subprocess.run(
-        [sys.executable, "-m", "pome_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=full_env,
-        cwd=cwd,
-    )
+from tests.helpers import run_pome
 
 
 @pytest.fixture
@@ -58,21 +32,6 @@ def cartpole_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert proc.returncode == 0, proc.stderr
     return run_dir
-
-
-def pome_in_process(*args: str) -> tuple[int, str, str]:
-    """Runs ``pome ARGS`` in this process (sharing its Ray, if any): (code, stdout, stderr)."""
-    from pome_cli.cli import main
-
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            main(list(args))
-        except SystemExit as exc:
-            code = exc.code if isinstance(exc.code, int) else 1
-        else:
-            code = 0
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(autouse=True)

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from gymnasium import spaces
 
-from pome_cli.agents import InputScaledConv2d, build_agent
+from pome_cli.learning.agents import InputScaledConv2d, build_agent
 
 
 def test_input_scaled_conv_is_a_conv_of_the_scaled_input():

@@ -7,10 +7,10 @@ import pytest
 from ale_py.vector_env import AtariVectorEnv
 from gymnasium.vector import AutoresetMode
 
-from pome_cli.config import EnvConfig
-from pome_cli.env_wrappers import AtariLearningSignals
-from pome_cli.envs import atari_rom_id, make_envs, paper_games, resolve_env
-from pome_cli.errors import UserError
+from pome_cli.envs.env_wrappers import AtariLearningSignals
+from pome_cli.envs.factory import atari_rom_id, make_envs, paper_games, resolve_env
+from pome_cli.runs.config import EnvConfig
+from pome_cli.runs.errors import UserError
 
 
 def raw_breakout(num_envs: int = 2, **kwargs) -> AtariVectorEnv:
@@ -166,7 +166,7 @@ def test_minatar_and_gym_names():
 
 
 def test_every_non_atari_name_that_pome_envs_prints_builds():
-    from pome_cli.envs import GYM_EXAMPLES, MINATAR_GAMES
+    from pome_cli.envs.factory import GYM_EXAMPLES, MINATAR_GAMES
 
     for name in [*GYM_EXAMPLES, *(f"MinAtar/{g}-v1" for g in MINATAR_GAMES)]:
         envs, _ = make_envs(EnvConfig(id=name, num_envs=2))

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli import config as config_mod
+from pome_cli.runs import config as config_mod
 
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = {"time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.conftest import pome_in_process, run_pome
+from tests.helpers import pome_in_process, run_pome
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pome_cli.envs import paper_games
+from pome_cli.envs.factory import paper_games
 
 ATARI_PRESETS = ["atari-ppo", "atari-decay", "atari-nondecay", "atari-model-based"]
 
@@ -100,10 +100,10 @@ def test_eval_score_is_the_summed_raw_reward(tmp_path: Path, monkeypatch: pytest
     """The score of a game equals the emulator's unclipped rewards summed until game over."""
     import ale_py.vector_env
 
-    from pome_cli import config as config_mod
-    from pome_cli.checkpoint import save_checkpoint
-    from pome_cli.evaluate import evaluate_checkpoint
-    from pome_cli.learner import Trainer
+    from pome_cli.learning.evaluate import evaluate_checkpoint
+    from pome_cli.learning.learner import Trainer
+    from pome_cli.runs import config as config_mod
+    from pome_cli.runs.checkpoint import save_checkpoint
 
     cfg = config_mod.resolve("atari-ppo", ["env.num_envs=1", "env.max_episode_frames=800"],
                              {"env.id": "Seaquest", "ppo.total_timesteps": 128})
@@ -201,8 +201,8 @@ def test_cartpole_eval_deterministic_json(pome, cartpole_run: Path, tmp_path: Pa
 def test_deterministic_eval_plays_the_greedy_policy(
     cartpole_run: Path, monkeypatch: pytest.MonkeyPatch
 ):
-    from pome_cli import learner
-    from pome_cli.evaluate import evaluate_checkpoint
+    from pome_cli.learning import learner
+    from pome_cli.learning.evaluate import evaluate_checkpoint
 
     final = cartpole_run / "checkpoints" / "final.pt"
     greedy = evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True)

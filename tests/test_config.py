@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli import config as C
-from pome_cli.errors import UserError
+from pome_cli.runs import config as C
+from pome_cli.runs.errors import UserError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -88,7 +88,7 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
     assert "pome_cli/paper_data/table1_ppo_vs_pome_decay.csv" in names
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
-    code = ("import pome_cli.config as C, pome_cli.envs as E; "
+    code = ("import pome_cli.runs.config as C, pome_cli.envs.factory as E; "
             f"assert C.__file__.startswith({str(unpacked)!r}), C.__file__; "
             "print(len(C.preset_names()), len(E.paper_games()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -101,7 +101,7 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
 def test_precision_auto_means_bf16_only_on_native_bf16_hardware():
     import torch
 
-    from pome_cli.learner import native_bf16, resolve_precision
+    from pome_cli.learning.learner import native_bf16, resolve_precision
 
     cpu = torch.device("cpu")
     assert native_bf16(cpu, "flags : fpu sse avx512f amx_bf16 amx_tile")

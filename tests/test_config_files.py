@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli import config as config_mod
-from pome_cli.errors import UserError
-from pome_cli.sweep import SweepRecord, build_plan
-from tests.conftest import pome_in_process
+from pome_cli.experiments.sweep import SweepRecord, build_plan
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.errors import UserError
+from tests.helpers import pome_in_process
 
 TINY = ["--total-timesteps", "512", "env.num_envs=2", "ppo.num_steps=128"]
 """A two-iteration CartPole run: enough to compare first iterations."""
@@ -122,7 +122,7 @@ def test_run_dir_config_starts_the_same_experiment(tmp_path: Path) -> None:
 
 
 def test_default_run_dir_is_named_by_the_file_stem(tmp_path: Path) -> None:
-    from pome_cli.run_dir import default_run_dir
+    from pome_cli.runs.run_dir import default_run_dir
 
     cfg = config_mod.resolve("cartpole-pome")
     path = default_run_dir(cfg, str(tmp_path / "exp" / "alpha005.yaml"), "CartPole-v1")

@@ -15,15 +15,15 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from pome_cli import config as config_mod
-from pome_cli.agents import build_agent
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.config import EnvConfig
-from pome_cli.env_wrappers import AtariLearningSignals
-from pome_cli.envs import episode_frame_cap, make_envs
-from pome_cli.learner import StopFlag, Trainer
-from pome_cli.progress import format_eta
-from pome_cli.run_logger import RunLogger
+from pome_cli.envs.env_wrappers import AtariLearningSignals
+from pome_cli.envs.factory import episode_frame_cap, make_envs
+from pome_cli.learning.agents import build_agent
+from pome_cli.learning.learner import StopFlag, Trainer
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.config import EnvConfig
+from pome_cli.runs.progress import format_eta
+from pome_cli.runs.run_logger import RunLogger
 from wrappers import FORCED_ACTION_KEY, PomeVectorWrapper
 from wrappers.dynamics_models import FrameDynamicsModel, GridDynamicsModel, VectorDynamicsModel
 

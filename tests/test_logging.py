@@ -10,9 +10,9 @@ from typing import Any
 
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from pome_cli import config as config_mod
-from pome_cli.run_dir import load_run_config
-from pome_cli.run_logger import METRIC_COLUMNS
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.run_dir import load_run_config
+from pome_cli.runs.run_logger import METRIC_COLUMNS
 
 
 def test_metrics_episodes_and_tensorboard(cartpole_run: Path):

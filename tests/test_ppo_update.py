@@ -14,9 +14,9 @@ import pytest
 import torch
 from scipy.stats import chisquare
 
-from pome_cli import config as config_mod
-from pome_cli.learner import Trainer, sample_actions
-from pome_cli.ppo_loss import ppo_loss
+from pome_cli.learning.learner import Trainer, sample_actions
+from pome_cli.learning.ppo_loss import ppo_loss
+from pome_cli.runs import config as config_mod
 
 CLIP = 0.2
 VF, ENT = 0.5, 0.03

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pome_cli import config as config_mod
-from pome_cli.report import paper_table, write_report
-from pome_cli.run_logger import METRIC_COLUMNS
-from pome_cli.sweep import sweep_lock
-from tests.conftest import pome_in_process, run_pome
+from pome_cli.experiments.report import paper_table, write_report
+from pome_cli.experiments.sweep import sweep_lock
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.run_logger import METRIC_COLUMNS
+from tests.helpers import pome_in_process, run_pome
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -30,7 +30,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def shipped(table: str) -> dict[str, dict[str, float]]:
-    """The paper's table as shipped, read here independently of pome_cli.report."""
+    """The paper's table as shipped, read here independently of pome_cli.experiments.report."""
     name = {"table1": "table1_ppo_vs_pome_decay.csv",
             "table2": "table2_ppo_modelbased_pome_nondecay.csv"}[table]
     text = resources.files("pome_cli").joinpath("paper_data", name).read_text()

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from pome_cli.checkpoint import load_checkpoint, save_checkpoint
-from pome_cli.errors import UserError
+from pome_cli.runs.checkpoint import load_checkpoint, save_checkpoint
+from pome_cli.runs.errors import UserError
 
 # 100 iterations of 2 envs x 16 steps: a run of a few seconds.
 SMALL = ["--preset", "cartpole-pome", "--total-timesteps", "3200", "env.num_envs=2",
@@ -63,7 +63,7 @@ def interrupt_after(run_dir: Path, sig: int, min_rows: int = 3,
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, str]]:
-    from tests.conftest import run_pome
+    from tests.helpers import run_pome
 
     run_dir = tmp_path_factory.mktemp("straight") / "run"
     proc = run_pome("run", *SMALL, "--run-dir", str(run_dir))

@@ -19,12 +19,12 @@ from typing import Any
 import pytest
 import torch
 
-from pome_cli import config as config_mod
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.learner import Trainer
-from pome_cli.run_dir import create_run_dir
-from pome_cli.run_logger import RunLogger
-from tests.conftest import run_pome
+from pome_cli.learning.learner import Trainer
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.run_dir import create_run_dir
+from pome_cli.runs.run_logger import RunLogger
+from tests.helpers import run_pome
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -114,9 +114,9 @@ CHILD = """
 import sys
 from pathlib import Path
 import torch
-from pome_cli import config as config_mod
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.learner import Trainer
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.learning.learner import Trainer
 from tests.test_resume_state import live_state, new_logger
 
 checkpoint, run_dir, out = map(Path, sys.argv[1:4])
@@ -201,7 +201,7 @@ KILLED_WRITER = """
 import io, sys, time
 from pathlib import Path
 import torch
-from pome_cli.checkpoint import load_checkpoint, save_checkpoint
+from pome_cli.runs.checkpoint import load_checkpoint, save_checkpoint
 
 latest, ready = Path(sys.argv[1]), Path(sys.argv[2])
 state = load_checkpoint(latest)

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli import config as config_mod
-from pome_cli.checkpoint import save_checkpoint
-from pome_cli.learner import Trainer
+from pome_cli.learning.learner import Trainer
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,9 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.errors import UserError
-from pome_cli.sweep import (
+from pome_cli.experiments.sweep import (
     LOCK_FILE,
     Plan,
     classify_exit,
@@ -27,7 +25,9 @@ from pome_cli.sweep import (
     read_last_row,
     split_list,
 )
-from tests.conftest import pome_in_process, run_pome
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.errors import UserError
+from tests.helpers import pome_in_process, run_pome
 
 # Tests that start Ray (in this process or in a subprocess) fail alone if Ray hangs.
 pytestmark = pytest.mark.timeout(300)
@@ -132,7 +132,7 @@ def test_sweep_finishes_every_run(finished_sweep):
         assert (entry["state"], entry["action"], entry["attempts"]) == ("finished", "new", 1)
         assert entry["steps"] == entry["total_steps"] == 1024
         assert entry["sps"] > 0
-    from pome_cli.run_dir import load_run_config
+    from pome_cli.runs.run_dir import load_run_config
 
     cfg = load_run_config(sweep_dir / "cartpole-pome/CartPole-v1/seed2")
     assert (cfg.seed, cfg.pome.target, cfg.torch_threads, cfg.env.num_envs) == (2, "pome", 1, 2)
@@ -264,7 +264,7 @@ def test_a_locked_directory_is_refused_in_one_line(tmp_path):
     pytest.importorskip("ray")
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    # Hold the lock as a running driver does (pome_cli.sweep.sweep_lock).
+    # Hold the lock as a running driver does (pome_cli.experiments.sweep.sweep_lock).
     with (out_dir / LOCK_FILE).open("a+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         lock.write("12345@elsewhere\n")

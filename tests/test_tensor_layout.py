@@ -6,7 +6,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from pome_cli.agents import build_agent
+from pome_cli.learning.agents import build_agent
 from wrappers.dynamics_models import FrameDynamicsModel
 from wrappers.tensor_layout import convolution_input
 

@@ -79,7 +79,7 @@ def imported_modules(source: str) -> list[str]:
 
 
 def test_imported_modules_helper_sees_pome_cli() -> None:
-    assert any("pome_cli" in m for m in imported_modules("from pome_cli import cli"))
+    assert any("pome_cli" in m for m in imported_modules("from pome_cli.cli import app as cli"))
     assert any("pome_cli" in m for m in imported_modules("def f():\n    import pome_cli.x\n"))
 
 

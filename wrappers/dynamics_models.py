@@ -467,8 +467,3 @@ def build_dynamics_model(
         f"the default dynamics model cannot handle observations of shape "
         f"{observation_space.shape} and dtype {observation_space.dtype}; pass a dynamics_model"
     )
-
-
-def count_parameters(module: nn.Module) -> int:
-    """Number of trainable parameters of ``module``."""
-    return sum(math.prod(p.shape) for p in module.parameters() if p.requires_grad)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,11 +11,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from pome_cli import config as config_mod
-from pome_cli.agents import build_agent
-from pome_cli.checkpoint import load_checkpoint
-from pome_cli.envs import make_envs
-from pome_cli.errors import UserError
+from pome_cli.envs.factory import make_envs
+from pome_cli.learning.agents import build_agent
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.errors import UserError
 
 __all__ = ["EvalResult", "evaluate_checkpoint", "grid_to_rgb"]
 
@@ -143,7 +142,7 @@ def evaluate_checkpoint(
                 if deterministic:
                     actions = logits.argmax(-1)
                 else:
-                    from pome_cli.learner import sample_actions
+                    from pome_cli.learning.learner import sample_actions
 
                     actions, _ = sample_actions(logits, generator)
             actions_np = actions.cpu().numpy()
@@ -178,7 +177,7 @@ def evaluate_checkpoint(
 
 
 def _needs_render(env_id: str) -> bool:
-    from pome_cli.envs import resolve_env
+    from pome_cli.envs.factory import resolve_env
 
     return resolve_env(env_id).family == "gym"
 
@@ -207,8 +206,3 @@ def write_video(path: str | Path, frames: list[np.ndarray], fps: int = 30) -> No
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
-
-
-def fmt(x: float) -> str:
-    """A score for the table."""
-    return "nan" if math.isnan(x) else f"{x:,.2f}"

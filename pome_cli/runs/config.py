@@ -23,8 +23,8 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from pome_cli.errors import UserError
-from pome_cli.suggest import did_you_mean
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.suggest import did_you_mean
 
 DEFAULT_PRESET = "atari-nondecay"
 """The preset of a bare ``pome run``."""

@@ -40,7 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pome_cli.errors import UserError
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.formatting import duration, integer
 
 FORMAT = "pome-sweep-1"
 """The ``format`` tag of ``sweep.json``."""
@@ -137,7 +138,7 @@ class Plan:
 
     def changed_file(self, newer: Plan) -> str | None:
         """``"PATH (key: a → b)"`` for a config file whose content differs in ``newer``."""
-        from pome_cli import config as config_mod
+        from pome_cli.runs import config as config_mod
 
         mine = {label: content for label, _, content in self.files}
         for label, path, content in newer.files:
@@ -183,7 +184,7 @@ class RunSpec:
 
 def expand_envs(names: list[str]) -> list[str]:
     """The env list with ``paper49`` replaced by the paper's 49 games."""
-    from pome_cli.envs import paper_games
+    from pome_cli.envs.factory import paper_games
 
     out: list[str] = []
     for name in names:
@@ -193,7 +194,7 @@ def expand_envs(names: list[str]) -> list[str]:
 
 def check_overrides(overrides: list[str]) -> None:
     """Parses the overrides (bad keys fail here) and refuses the keys the sweep sets."""
-    from pome_cli import config as config_mod
+    from pome_cli.runs import config as config_mod
 
     config_mod.parse_overrides(overrides)
     for item in overrides:
@@ -209,7 +210,7 @@ def plan_sources(presets: list[str]) -> dict[str, str]:
 
     Each is loaded (bad presets and files fail here); two items with one label are refused.
     """
-    from pome_cli import config as config_mod
+    from pome_cli.runs import config as config_mod
 
     sources: dict[str, str] = {}
     for item in presets:
@@ -227,7 +228,7 @@ def plan_sources(presets: list[str]) -> dict[str, str]:
 
 def pinned_files(sources: dict[str, str]) -> tuple[tuple[str, str, str], ...]:
     """The plan's ``files``: each config file's label, path and resolved content."""
-    from pome_cli import config as config_mod
+    from pome_cli.runs import config as config_mod
 
     return tuple(
         (label, source, config_mod.resolved_content(source))
@@ -248,8 +249,8 @@ def build_plan(
     Unknown presets or envs, bad override keys or values, and configs that do not validate
     (e.g. a budget smaller than one rollout) raise :class:`UserError`.
     """
-    from pome_cli import config as config_mod
-    from pome_cli.envs import resolve_env
+    from pome_cli.envs.factory import resolve_env
+    from pome_cli.runs import config as config_mod
 
     sources = plan_sources(presets)
     check_overrides(overrides)
@@ -510,7 +511,7 @@ class SweepRecord:
         return cls(out, plan, runs, created)
 
     def save(self) -> None:
-        from pome_cli.checkpoint import atomic_write_text
+        from pome_cli.runs.checkpoint import atomic_write_text
 
         payload = {
             "format": FORMAT,
@@ -679,18 +680,6 @@ def concurrency(ray: Any, cpus_per_run: float, gpus_per_run: float,
 
 
 # -------------------------------------------------------------------------- progress
-def fmt_duration(seconds: float) -> str:
-    """``3725`` → ``"1h 02m"``; ``"—"`` for unknown."""
-    if seconds is None or not math.isfinite(seconds) or seconds < 0:
-        return "—"
-    s = round(seconds)
-    if s < 60:
-        return f"{s}s"
-    if s < 3600:
-        return f"{s // 60}m {s % 60:02d}s"
-    if s < 86400:
-        return f"{s // 3600}h {s % 3600 // 60:02d}m"
-    return f"{s // 86400}d {s % 86400 // 3600:02d}h"
 
 
 class SweepProgress:
@@ -733,7 +722,7 @@ class SweepProgress:
                force: bool = False) -> None:
         left = counts["pending"] + counts["interrupted"]
         status = (f"running {counts['running']} | failed {counts['failed']} | left {left} | "
-                  f"{sps:,.0f} SPS | ETA {fmt_duration(eta)}")
+                  f"{sps:,.0f} SPS | ETA {duration(eta)}")
         if self._progress is not None:
             self._progress.update(self._task, completed=counts["finished"], status=status)
             return
@@ -770,8 +759,6 @@ def check_options(opts: SweepOptions) -> None:
         parse_address(opts.address)
 
 
-def _fmt_int(n: float) -> str:
-    return f"{int(n):,}"
 
 
 def _count(n: float, noun: str) -> str:
@@ -796,9 +783,9 @@ def summary_line(record: SweepRecord, specs: list[RunSpec]) -> str:
     return (
         f"sweep {record.out}: {len(specs)} runs = {_count(len(plan.presets), 'preset')} × "
         f"{_count(len(plan.envs), 'env')} × {_count(len(plan.seeds), 'seed')}, "
-        f"{_fmt_int(total)} agent steps\n"
+        f"{integer(total)} agent steps\n"
         f"  {c['finished']} finished, {resume} to resume, {start} to start{rerun}; "
-        f"{_fmt_int(_steps_left(record))} steps left"
+        f"{integer(_steps_left(record))} steps left"
     )
 
 
@@ -815,9 +802,9 @@ def dry_run(record: SweepRecord, specs: list[RunSpec], opts: SweepOptions) -> st
     for preset in record.plan.presets:
         mine = [s for s in specs if s.preset == preset]
         per_run = sorted({s.total_steps for s in mine})
-        per = _fmt_int(per_run[0]) if len(per_run) == 1 else "varies"
+        per = integer(per_run[0]) if len(per_run) == 1 else "varies"
         lines.append(f"  {preset:<22}{len(mine):>6}{per:>14}"
-                     f"{_fmt_int(sum(s.total_steps for s in mine)):>18}")
+                     f"{integer(sum(s.total_steps for s in mine)):>18}")
     measured = measured_sps(record)
     if opts.sps is not None:
         per_run_sps, source = opts.sps, "given by --sps"
@@ -841,9 +828,9 @@ def dry_run(record: SweepRecord, specs: list[RunSpec], opts: SweepOptions) -> st
     else:
         agg = per_run_sps * slots
         lines.append(
-            f"  time: {_fmt_int(left)} steps at {per_run_sps:,.0f} SPS per run ({source}) × "
+            f"  time: {integer(left)} steps at {per_run_sps:,.0f} SPS per run ({source}) × "
             f"{slots} concurrent runs ({slots_note}) = {agg:,.0f} SPS: about "
-            f"{fmt_duration(left / agg)}"
+            f"{duration(left / agg)}"
         )
     lines.append("  dry run: nothing was started or written")
     return "\n".join(lines)
@@ -915,7 +902,7 @@ class SweepDriver:
         if result.get("action") == "skip":
             entry["attempts"] = max(0, int(entry["attempts"]) - 1)
         self.record.save()
-        steps = f"{_fmt_int(entry['steps'])}/{_fmt_int(entry['total_steps'])} steps"
+        steps = f"{integer(entry['steps'])}/{integer(entry['total_steps'])} steps"
         if entry["state"] == "finished":
             self.progress.event(f"done   {key} ({steps}, {result.get('wall_s', 0):.1f}s)")
         elif entry["state"] == "interrupted":
@@ -1044,7 +1031,7 @@ def run_sweep(
 def _final_report(record: SweepRecord, elapsed: float) -> int:
     c = record.counts()
     print(f"sweep {record.out}: {c['finished']} finished, {c['failed']} failed, "
-          f"{c['pending'] + c['interrupted']} left ({fmt_duration(elapsed)})")
+          f"{c['pending'] + c['interrupted']} left ({duration(elapsed)})")
     failed = [(k, r) for k, r in record.runs.items() if r["state"] == "failed"]
     for key, entry in failed:
         print(f"  failed: {key}: {entry['error']} (log: {record.out / LOG_DIR / key}.log)")

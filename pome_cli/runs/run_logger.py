@@ -16,7 +16,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pome_cli.checkpoint import atomic_write_text
+from pome_cli.runs.checkpoint import atomic_write_text
+from pome_cli.runs import formatting
 
 METRIC_COLUMNS = (
     "global_step",
@@ -79,10 +80,6 @@ def _have_wandb_credentials() -> bool:
         return False
 
 
-def _fmt(value: Any) -> str:
-    if isinstance(value, float):
-        return "nan" if math.isnan(value) else repr(value)
-    return str(value)
 
 
 class RunLogger:
@@ -152,13 +149,13 @@ class RunLogger:
         return None
 
     def log_episode(self, global_step: int, score: float, length: int) -> None:
-        self._episodes.write(f"{global_step},{_fmt(float(score))},{int(length)}\n")
+        self._episodes.write(f"{global_step},{formatting.exact(float(score))},{int(length)}\n")
         if self._tb is not None:
             self._tb.add_scalar("charts/episodic_return", score, global_step)
             self._tb.add_scalar("charts/episodic_length", length, global_step)
 
     def log_iteration(self, metrics: dict[str, Any]) -> None:
-        self._metrics.write(",".join(_fmt(metrics.get(c, float("nan"))) for c in METRIC_COLUMNS))
+        self._metrics.write(",".join(formatting.exact(metrics.get(c, float("nan"))) for c in METRIC_COLUMNS))
         self._metrics.write("\n")
         self._metrics.flush()
         self._episodes.flush()

@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 
-from pome_cli.errors import UserError
+from pome_cli.runs.errors import UserError
 
 FORMAT = "pome-checkpoint-1"
 """The format tag; a checkpoint with another one is refused."""

@@ -4,7 +4,7 @@
   protocol: no sticky actions, 4 frames per step max-pooled, 84×84 grayscale, 4 stacked
   frames, up to 30 no-op starts, FIRE on reset, NoFrameskip-v4's episode cap (400,000 frames,
   300,000 for SpaceInvaders, as a truncation); then
-  :class:`~pome_cli.env_wrappers.AtariLearningSignals` for life-loss terminals, FIRE after a
+  :class:`~pome_cli.envs.env_wrappers.AtariLearningSignals` for life-loss terminals, FIRE after a
   lost life (``env.fire_on_life_loss``), clipped rewards and raw whole-game scores. Paper
   names (``Seaquest``, ``MontezumaRevenge``), ROM ids (``seaquest``) and Gymnasium ids
   (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``) all work; the settings are ours, not
@@ -25,10 +25,10 @@ from importlib import resources
 import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from pome_cli.config import EnvConfig
-from pome_cli.env_wrappers import AtariLearningSignals, EpisodeStatistics
-from pome_cli.errors import UserError
-from pome_cli.suggest import did_you_mean
+from pome_cli.envs.env_wrappers import AtariLearningSignals, EpisodeStatistics
+from pome_cli.runs.config import EnvConfig
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.suggest import did_you_mean
 
 __all__ = [
     "GYM_EXAMPLES",

@@ -7,20 +7,20 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pome_cli import config as config_mod
-from pome_cli.checkpoint import load_checkpoint, remove_stale_temporaries
-from pome_cli.config import Config
-from pome_cli.errors import UserError
-from pome_cli.learner import StopFlag, Trainer, resolve_device
-from pome_cli.progress import TrainingProgress
-from pome_cli.run_dir import (
+from pome_cli.learning.learner import StopFlag, Trainer, resolve_device
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint, remove_stale_temporaries
+from pome_cli.runs.config import Config
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.progress import TrainingProgress
+from pome_cli.runs.run_dir import (
     checkpoint_path,
     create_run_dir,
     default_run_dir,
     load_run_config,
     require_run_dir,
 )
-from pome_cli.run_logger import RunLogger
+from pome_cli.runs.run_logger import RunLogger
 
 
 def start_run(

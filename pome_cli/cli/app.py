@@ -1,6 +1,6 @@
 """The ``pome`` command line (Typer).
 
-Bad input never shows a traceback: :class:`~pome_cli.errors.UserError` and usage errors are
+Bad input never shows a traceback: :class:`~pome_cli.runs.errors.UserError` and usage errors are
 printed as one line on stderr with exit code 2.
 """
 
@@ -15,8 +15,8 @@ from typing import Any
 import typer
 
 from pome_cli import __version__
-from pome_cli import config as config_mod
-from pome_cli.errors import UserError
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.errors import UserError
 
 app = typer.Typer(
     add_completion=False,
@@ -74,7 +74,7 @@ def run(
     ),
 ) -> None:
     """Train an agent: PPO, POME or model-based PPO, as the preset says."""
-    from pome_cli.training import resume_run, start_run
+    from pome_cli.cli.run_command import resume_run, start_run
 
     options: dict[str, Any] = {}
     if env is not None:
@@ -134,9 +134,10 @@ def eval_command(
     from rich.console import Console
     from rich.table import Table
 
-    from pome_cli.checkpoint import atomic_write_text
-    from pome_cli.evaluate import evaluate_checkpoint, fmt, write_video
-    from pome_cli.learner import resolve_device
+    from pome_cli.learning.evaluate import evaluate_checkpoint, write_video
+    from pome_cli.learning.learner import resolve_device
+    from pome_cli.runs.checkpoint import atomic_write_text
+    from pome_cli.runs.formatting import number
 
     if video is not None and video.suffix.lower() not in (".mp4", ".gif"):
         raise UserError(f"--video must end in .mp4 or .gif, got {video.name}")
@@ -154,8 +155,9 @@ def eval_command(
                         f"({'deterministic' if deterministic else 'stochastic'} policy)")
     for col in ("episodes", "mean ± std", "min", "max", "mean length"):
         table.add_column(col, justify="right")
-    table.add_row(str(d["episodes"]), f"{fmt(d['mean'])} ± {fmt(d['std'])}", fmt(d["min"]),
-                  fmt(d["max"]), f"{d['mean_length']:,.1f}")
+    score = {k: number(d[k], 2, missing="nan") for k in ("mean", "std", "min", "max")}
+    table.add_row(str(d["episodes"]), f"{score['mean']} ± {score['std']}", score["min"],
+                  score["max"], f"{d['mean_length']:,.1f}")
     Console().print(table)
     if json_path is not None:
         atomic_write_text(json_path, json.dumps({"checkpoint": str(checkpoint), **d}, indent=2))
@@ -203,7 +205,7 @@ def config_diff(
 @app.command()
 def envs() -> None:
     """List the supported environments."""
-    from pome_cli.envs import GYM_EXAMPLES, MINATAR_GAMES, paper_games
+    from pome_cli.envs.factory import GYM_EXAMPLES, MINATAR_GAMES, paper_games
 
     games = paper_games()
     typer.echo(f"Atari, the paper's {len(games)} games (ale-py AtariVectorEnv; ROM ids work too):")
@@ -217,7 +219,7 @@ def envs() -> None:
         typer.echo(f"  {name}")
 
 
-from pome_cli.cli_sweep import register as _register_sweep  # noqa: E402
+from pome_cli.cli.sweep_commands import register as _register_sweep  # noqa: E402
 
 _register_sweep(app)
 

@@ -17,25 +17,13 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-
-def _fmt_score(x: float) -> str:
-    return "—" if x is None or math.isnan(x) else f"{x:,.1f}"
+from pome_cli.runs import formatting
 
 
-def _fmt_alpha(x: float) -> str:
-    return "—" if x is None or math.isnan(x) else f"{x:.3f}"
 
 
-def format_eta(seconds: float) -> str:
-    """``12:09:07`` for a duration in seconds, ``2d 03:00:00`` over a day, ``—`` if unknown."""
-    if seconds is None or not math.isfinite(seconds) or seconds < 0:
-        return "—"
-    total = round(seconds)
-    days, rest = divmod(total, 86_400)
-    hours, rest = divmod(rest, 3_600)
-    minutes, secs = divmod(rest, 60)
-    clock = f"{hours:02d}:{minutes:02d}:{secs:02d}"
-    return f"{days}d {clock}" if days else clock
+
+
 
 
 class TrainingProgress:
@@ -86,8 +74,8 @@ class TrainingProgress:
                 self._task,
                 completed=step,
                 sps=f"{sps:,.0f}",
-                score=_fmt_score(score),
-                alpha=_fmt_alpha(alpha),
+                score=formatting.number(score),
+                alpha=formatting.number(alpha, 3),
             )
             return
         now = time.monotonic()
@@ -96,7 +84,7 @@ class TrainingProgress:
             eta = (self.total - step) / sps if sps and sps > 0 else float("nan")
             print(
                 f"[{self.title}] step {step:,}/{self.total:,} | {sps:,.0f} SPS | "
-                f"score {_fmt_score(score)} | α {_fmt_alpha(alpha)} | ETA {format_eta(eta)}",
+                f"score {formatting.number(score)} | α {formatting.number(alpha, 3)} | ETA {formatting.clock(eta)}",
                 file=sys.stderr,
                 flush=True,
             )

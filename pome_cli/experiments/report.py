@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from pome_cli.errors import UserError
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.formatting import exact, number, percent
 
 LAST_GAMES = 100
 """Finished games per seed in its final score (the paper's "last 100 episodes")."""
@@ -141,8 +142,8 @@ def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
               error: str | None = None) -> RunData:
-    from pome_cli.run_dir import load_run_config
-    from pome_cli.sweep import run_progress
+    from pome_cli.experiments.sweep import run_progress
+    from pome_cli.runs.run_dir import load_run_config
 
     run = RunData(preset, env, seed, path, "incomplete")
     run.steps = run_progress(path)[0]
@@ -165,7 +166,7 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
 
 def find_runs(sweep_dir: Path) -> tuple[list[RunData], list[str]]:
     """Every run of a sweep directory, and the preset order (the plan's when known)."""
-    from pome_cli.sweep import SweepRecord, is_locked
+    from pome_cli.experiments.sweep import SweepRecord, is_locked
 
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
@@ -266,7 +267,7 @@ class Report:
 
 
 def _env_order(envs: set[str]) -> list[str]:
-    from pome_cli.envs import paper_games
+    from pome_cli.envs.factory import paper_games
 
     games = [g for g in paper_games() if g in envs]
     return games + sorted(envs - set(games))
@@ -346,12 +347,6 @@ def paper_win_counts(columns: dict[str, str], envs: list[str]) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- output
-def _num(x: float, digits: int = 1) -> str:
-    return "—" if x is None or not math.isfinite(x) else f"{x:,.{digits}f}"
-
-
-def _pct(x: float) -> str:
-    return "—" if not math.isfinite(x) else f"{x:+.1f}%"
 
 
 def _steps(cell: Cell) -> str:
@@ -398,11 +393,12 @@ def markdown_table(cells: list[Cell], columns: dict[str, str]) -> str:
             seeds += f" (+{len(c.others)} not finished)"
         improvement = _improvement(c, by_key)
         vs = "baseline" if c.target == "model_free" and c.baseline is None else (
-            f"{_pct(improvement)} vs {c.baseline}" if math.isfinite(improvement) else "—")
-        row = [c.env, c.preset, seeds, _num(c.mean), _num(c.se), _steps(c), _games(c), vs]
+            f"{percent(improvement)} vs {c.baseline}" if math.isfinite(improvement) else "—")
+        row = [c.env, c.preset, seeds, number(c.mean), number(c.se), _steps(c), _games(c), vs]
         if columns:
-            label = f"{_num(c.paper)} ({COLUMN_LABELS[c.paper_column]})" if c.paper_column else "—"
-            row += [label, _pct(_paper_improvement(c))]
+            label = (f"{number(c.paper)} ({COLUMN_LABELS[c.paper_column]})" if c.paper_column
+                     else "—")
+            row += [label, percent(_paper_improvement(c))]
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -424,8 +420,8 @@ def csv_text(cells: list[Cell]) -> str:
     """``report.csv``: one row per (env, preset), numbers unrounded, empty for undefined."""
     by_key = {(c.env, c.preset): c for c in cells}
 
-    def num(x: float) -> str:
-        return "" if x is None or not math.isfinite(x) else repr(float(x))
+    def num(x: float | None) -> str:
+        return exact(None if x is None else float(x), missing="")
 
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
@@ -616,7 +612,7 @@ def render_markdown(report: Report, sweep_dir: Path, plots: list[Path], out: Pat
 
 def write_report(sweep_dir: Path, *, paper: str = "auto", out: Path | None = None) -> Report:
     """``pome report``: writes report.md, report.csv and the plots; returns the report."""
-    from pome_cli.checkpoint import atomic_write_text
+    from pome_cli.runs.checkpoint import atomic_write_text
 
     sweep_dir = Path(sweep_dir)
     report = build_report(sweep_dir, paper)

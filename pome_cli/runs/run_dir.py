@@ -14,9 +14,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pome_cli import config as config_mod
-from pome_cli.config import Config
-from pome_cli.errors import UserError
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.config import Config
+from pome_cli.runs.errors import UserError
 
 CONFIG_FILE = "config.yaml"
 CHECKPOINTS = "checkpoints"

@@ -7,7 +7,7 @@ actor-critic on the PPO objective of the paper (eq. pome-obj)::
 
     L = −L^clip(θ) + β·KL[π_old || π_θ] − c_ent·H[π_θ] + c_v·L_v(φ)
 
-with advantages normalised per minibatch (:func:`pome_cli.ppo_loss.ppo_loss`), global
+with advantages normalised per minibatch (:func:`pome_cli.learning.ppo_loss.ppo_loss`), global
 gradient clipping, and the learning rate (and, with ``ppo.clip_schedule: linear``, the clip
 range) annealed linearly to 0. The dynamics model's own loss ``c_T·L_T + L_r`` is trained by
 the wrapper on the same rollout, at the same (annealed) learning rate unless
@@ -30,14 +30,14 @@ import torch
 from torch import nn
 
 from pome_cli import __version__
-from pome_cli import config as config_mod
-from pome_cli.agents import ActorCritic, build_agent
-from pome_cli.checkpoint import save_checkpoint
-from pome_cli.config import Config
-from pome_cli.envs import EnvSpec, make_envs
-from pome_cli.errors import UserError
-from pome_cli.ppo_loss import ppo_loss
-from pome_cli.run_logger import RunLogger
+from pome_cli.envs.factory import make_envs
+from pome_cli.learning.agents import ActorCritic, build_agent
+from pome_cli.learning.ppo_loss import ppo_loss
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import save_checkpoint
+from pome_cli.runs.config import Config
+from pome_cli.runs.errors import UserError
+from pome_cli.runs.run_logger import RunLogger
 from wrappers import PomeVectorWrapper
 
 __all__ = ["StopFlag", "TrainResult", "Trainer", "resolve_device"]
@@ -200,14 +200,6 @@ class Trainer:
             return self.agent.get_value(obs).float()
 
     # ----------------------------------------------------------------------- summary
-    @property
-    def num_parameters(self) -> int:
-        """Trainable parameters of the agent and of the dynamics model."""
-        modules: list[nn.Module] = [self.agent]
-        if self.envs.dynamics_model is not None:
-            modules.append(self.envs.dynamics_model)
-        return sum(p.numel() for m in modules for p in m.parameters() if p.requires_grad)
-
     def summary(self) -> str:
         """One line: env, observation shape, actions, parameters."""
         obs = self.raw_envs.single_observation_space
@@ -499,8 +491,3 @@ class Trainer:
 
     def close(self) -> None:
         self.envs.close()
-
-
-def spec_of(state: dict[str, Any]) -> EnvSpec:
-    """The env spec a checkpoint recorded."""
-    return EnvSpec(**state["env"])

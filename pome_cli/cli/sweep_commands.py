@@ -46,7 +46,7 @@ def sweep(
     ),
 ) -> None:
     """Run presets × envs × seeds as Ray tasks; rerun the same command to resume."""
-    from pome_cli.sweep import SweepOptions, parse_seeds, run_sweep, split_list
+    from pome_cli.experiments.sweep import SweepOptions, parse_seeds, run_sweep, split_list
 
     opts = SweepOptions(
         out=out, address=address, cpus_per_run=cpus_per_run, gpus_per_run=gpus_per_run,
@@ -75,7 +75,7 @@ def report(
     ),
 ) -> None:
     """Final scores over seeds, next to the paper's tables; win counts; plots."""
-    from pome_cli.report import write_report
+    from pome_cli.experiments.report import write_report
 
     result = write_report(sweep_dir, paper=paper, out=out)
     typer.echo(result.text)

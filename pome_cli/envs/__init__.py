@@ -1,0 +1,9 @@
+"""The environments a run trains on: env ids, vector-env construction and the wrappers that
+turn raw games into learning signals.
+
+`factory` resolves an `EnvConfig` into a Gymnasium vector env (Atari through ale-py's
+`AtariVectorEnv`, MinAtar, classic control) and `env_wrappers` holds the vector wrappers the
+learner needs on top (Atari life-loss terminals, forced FIRE steps, raw-score episode
+statistics). May import `pome_cli.runs` and `wrappers`; never the learner, the experiments or
+the CLI.
+"""

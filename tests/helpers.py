@@ -1,0 +1,48 @@
+"""Helpers shared by the tests: run the ``pome`` command in a subprocess or in this process."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_pome(
+    *args: str,
+    timeout: float = 240,
+    env: dict[str, str] | None = None,
+    unset: tuple[str, ...] = (),
+    cwd: Path | None = None,
+) -> subprocess.CompletedProcess[str]:
+    """Runs ``python -m pome_cli ARGS`` and returns the finished process (text output)."""
+    full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+    for name in unset:
+        full_env.pop(name, None)
+    return subprocess.run(
+        [sys.executable, "-m", "pome_cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+        cwd=cwd,
+    )
+
+
+def pome_in_process(*args: str) -> tuple[int, str, str]:
+    """Runs ``pome ARGS`` in this process (sharing its Ray, if any): (code, stdout, stderr)."""
+    from pome_cli.cli.app import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(list(args))
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else 1
+        else:
+            code = 0
+    return code, out.getvalue(), err.getvalue()
