@@ -33,7 +33,8 @@ import torch
 from ale_py.vector_env import AtariVectorEnv
 
 from pome_cli.learning.agents import build_agent
-from pome_cli.learning.learner import native_bf16, sample_actions
+from pome_cli.learning.sampling import sample_actions
+from pome_cli.runs.runtime import native_bf16
 
 
 def make_env(num_envs: int, threads: int) -> AtariVectorEnv:

@@ -16,7 +16,7 @@ import torch
 
 from pome_cli.envs.factory import make_envs
 from pome_cli.learning.agents import ActorCritic, build_agent
-from pome_cli.learning.learner import sample_actions
+from pome_cli.learning.sampling import sample_actions
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.config import Config

@@ -14,9 +14,10 @@ restored afterwards) in ``torch.profiler.record_function("phase/...")`` ranges:
   training: the POME/GAE math, with sub-phases ``phase/advantages/model_forward``
   (``_model_evaluation``: T̂, r̂ and L_T over the rollout) and ``phase/advantages/values``
   (every ``value_fn`` pass the wrapper makes: predicted states, truncated final observations);
-* ``phase/model_train``: ``DynamicsModelTrainer.fit`` (cloning, shuffling and indexing the
-  minibatches, backward, gradient clipping, ``zero_grad``), with sub-phases
-  ``phase/model_train/forward`` (the model's ``training_errors`` or ``forward``) and
+* ``phase/model_train``: ``DynamicsModelTrainer.fit`` (preparing the model's inputs,
+  shuffling and gathering the minibatches, backward, gradient clipping, ``zero_grad``), with
+  sub-phases ``phase/model_train/forward`` (the model's ``training_errors_from``,
+  ``training_errors`` or ``forward``, whichever the trainer calls) and
   ``phase/model_train/optimizer`` (Adam's ``step``);
 * ``phase/update``: ``Trainer._update`` (PPO loss, backward, clipping, shuffling), with
   ``phase/update/forward`` (the agent's forward) and ``phase/update/optimizer``;
@@ -129,7 +130,9 @@ def phase_labels(trainer: Any) -> Iterator[None]:
     if model_trainer is not None:
         patch(model_trainer, "fit", labelled("phase/model_train", model_trainer.fit))
         model = model_trainer.model
-        name = "training_errors" if hasattr(model, "training_errors") else "forward"
+        # What the trainer calls per minibatch: the prepared path, training_errors, forward.
+        name = next(n for n in ("training_errors_from", "training_errors", "forward")
+                    if hasattr(model, n))
         patch(model, name, labelled("phase/model_train/forward", getattr(model, name)))
         if model_trainer.optimizer is not None:
             opt = model_trainer.optimizer

@@ -34,6 +34,10 @@ PHASES = ("time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_
 computation (value passes over real and predicted states, the math), dynamics-model training,
 the PPO update."""
 
+ROOFLINE_TIMERS = {"policy": "time/policy_s", "advantages": "time/advantages_s",
+                   "model_train": "time/model_train_s", "ppo_update": "time/update_s"}
+"""kernel_roofline's phases and the learner's timer of each."""
+
 SUITES = {
     "atari": ("atari-ppo", "atari-nondecay", "atari-model-based"),
     "minatar": ("minatar-ppo", "minatar-pome"),
@@ -56,8 +60,12 @@ def _cuda_peak_mb() -> float | None:
 
 
 def worker_train(preset: str, env: str, iterations: int, warmup: int, device: str,
-                 overrides: list[str]) -> dict[str, Any]:
-    """Trains ``warmup + iterations`` iterations of a preset; times the last ``iterations``."""
+                 overrides: list[str], roofline: bool = False) -> dict[str, Any]:
+    """Trains ``warmup + iterations`` iterations of a preset; times the last ``iterations``.
+
+    ``roofline``: afterwards, count each phase's multiply-adds on the last rollout and time
+    its kernels alone (``bench/kernel_roofline.py``); the peak RSS is read before that.
+    """
     import tempfile
 
     from pome_cli.learning.learner import Trainer
@@ -67,6 +75,21 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
     cfg = config_mod.resolve(preset, overrides, {"env.id": env, "device": device})
     trainer = Trainer(cfg)
     rows: list[dict[str, Any]] = []
+    # The last rollout and PPO-update arguments (references, not copies: no cost in the loop).
+    last: dict[str, Any] = {}
+    wrapper, update = trainer.envs, trainer._update
+    train_model = wrapper._train_model
+
+    def keep_rollout(rollout: Any) -> float:
+        last["rollout"] = rollout
+        return train_model(rollout)
+
+    def keep_update(*args: Any, **kwargs: Any) -> Any:
+        last["update"] = (args, kwargs)
+        return update(*args, **kwargs)
+
+    if roofline:
+        wrapper._train_model, trainer._update = keep_rollout, keep_update
     with tempfile.TemporaryDirectory() as tmp:
         logger = RunLogger(Path(tmp), config={}, run_name="bench", tensorboard=False)
         trainer.train(Path(tmp), logger, max_iterations=warmup)
@@ -76,11 +99,18 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
         elapsed = time.perf_counter() - start
         steps = trainer.global_step - start_step
         logger.close()
-    trainer.close()
     phases = {p: statistics.median(r[p] for r in rows) for p in PHASES}
-    return {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
-            "phases": phases, "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
-            "threads": __import__("torch").get_num_threads()}
+    out = {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
+           "phases": phases, "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
+           "threads": __import__("torch").get_num_threads()}
+    if roofline and "rollout" in last:
+        import kernel_roofline  # bench/kernel_roofline.py, beside this script
+
+        runners = kernel_roofline.phase_runners(trainer, last["rollout"], last["update"])
+        seconds = {name: phases[timer] for name, timer in kernel_roofline.TIMER_OF_PHASE.items()}
+        out["roofline"] = kernel_roofline.roofline(runners, seconds)
+    trainer.close()
+    return out
 
 
 def worker_raw_env(preset: str, env: str, steps: int, overrides: list[str]) -> dict[str, Any]:
@@ -185,6 +215,16 @@ def summarise(name: str, results: list[dict[str, Any]]) -> dict[str, Any]:
     out["cuda_peak_mb"] = max(cuda) if cuda else None
     if ok and "phases" in ok[0]:
         out["phases"] = {p: _median([r["phases"][p] for r in ok]) for p in PHASES}
+    rooflines = [r["roofline"] for r in ok if "roofline" in r]
+    if rooflines:
+        out["roofline"] = rooflines[0]
+        # The rates at the phases' median times over all repeats.
+        for name, row in out["roofline"]["phases"].items():
+            seconds = out["phases"].get(ROOFLINE_TIMERS[name])
+            if seconds:
+                row["phase_s"] = seconds
+                row["achieved_gmacs"] = row["macs"] / seconds / 1e9
+                row["fp32_efficiency"] = row["kernel_fp32_s"] / seconds
     return out
 
 
@@ -215,7 +255,8 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
                 res = run_worker("sb3", payload, args.timeout)
             else:
                 payload = {"preset": name, "env": env, "iterations": iterations,
-                           "warmup": warmup, "device": args.device, "overrides": overrides}
+                           "warmup": warmup, "device": args.device, "overrides": overrides,
+                           "roofline": args.roofline and rep == 0}
                 res = run_worker("train", payload, args.timeout)
             results[name].append(res)
             shown = f"{res['sps']:,.0f} SPS" if "sps" in res else res
@@ -276,6 +317,12 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append("Median of the per-repeat ratios: " + ", ".join(
             f"{k} = {v:.2f}" if v is not None else f"{k} = —" for k, v in paired.items()))
         lines.append("")
+        for name, row in suite["rows"].items():
+            if "roofline" in row:
+                import kernel_roofline  # bench/kernel_roofline.py, beside this script
+
+                lines += [f"#### {name}: multiply-adds per phase and the rates reached", "",
+                          kernel_roofline.markdown(row["roofline"]), ""]
     return "\n".join(lines)
 
 
@@ -294,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated subset of each suite's presets (the first is the "
                              "baseline of the ratios)")
     parser.add_argument("--no-sb3", dest="sb3", action="store_false", help="skip the SB3 peer")
+    parser.add_argument("--no-roofline", dest="roofline", action="store_false",
+                        help="skip counting each phase's multiply-adds and timing its kernels "
+                             "alone (bench/kernel_roofline.py; done in the first repeat)")
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
                         help="config override for every preset (repeatable)")
     parser.add_argument("--smoke", action="store_true", help="tiny sizes: plumbing check")
@@ -308,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
         p = json.loads(args.payload)
         if args.worker == "train":
             out = worker_train(p["preset"], p["env"], p["iterations"], p["warmup"],
-                               p["device"], p["overrides"])
+                               p["device"], p["overrides"], p.get("roofline", False))
         elif args.worker == "raw_env":
             out = worker_raw_env(p["preset"], p["env"], p["steps"], p["overrides"])
         else:

@@ -37,7 +37,7 @@ from policy_rollouts import load_policy
 
 from pome_cli.envs.factory import make_envs
 from pome_cli.learning.agents import ActorCritic
-from pome_cli.learning.learner import sample_actions
+from pome_cli.learning.sampling import sample_actions
 from wrappers import PomeVectorWrapper
 from wrappers.tensor_layout import convolution_input
 

@@ -33,12 +33,3 @@ def cartpole_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert proc.returncode == 0, proc.stderr
     return run_dir
 
-
-@pytest.fixture(autouse=True)
-def _restore_torch_threads():
-    """A Trainer built in-process may set torch's thread count: give each test the default."""
-    import torch
-
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)

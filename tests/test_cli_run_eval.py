@@ -201,7 +201,7 @@ def test_cartpole_eval_deterministic_json(pome, cartpole_run: Path, tmp_path: Pa
 def test_deterministic_eval_plays_the_greedy_policy(
     cartpole_run: Path, monkeypatch: pytest.MonkeyPatch
 ):
-    from pome_cli.learning import learner
+    from pome_cli.learning import evaluate
     from pome_cli.learning.evaluate import evaluate_checkpoint
 
     final = cartpole_run / "checkpoints" / "final.pt"
@@ -212,11 +212,11 @@ def test_deterministic_eval_plays_the_greedy_policy(
     def no_sampling(*args: object) -> None:
         raise AssertionError("a deterministic evaluation sampled an action")
 
-    monkeypatch.setattr(learner, "sample_actions", no_sampling)
+    monkeypatch.setattr(evaluate, "sample_actions", no_sampling)
     assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True).lengths == (
         greedy.lengths
     )
-    monkeypatch.setattr(learner, "sample_actions", lambda logits, g: (logits.argmax(-1), None))
+    monkeypatch.setattr(evaluate, "sample_actions", lambda logits, g: (logits.argmax(-1), None))
     assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=False).lengths == (
         greedy.lengths
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import zipfile
@@ -58,13 +59,22 @@ def test_round_trip_through_a_dict():
     ("ppo.lerning_rate=1", "did you mean 'ppo.learning_rate'"),
     ("env=3", "is a group"),
     ("ppo.num_minibatches=3", "not divisible"),
-    ("pome.target=bogus", "pome.target must be"),
+    ("pome.target=bogus", "pome.target must be one of 'pome', 'model_free', 'model_based'"),
+    ("pome.target=model-based", "(did you mean 'model_based'?)"),
+    ("pome.alpha_schedule=linaer", "(did you mean 'linear'?)"),
+    ("ppo.clip_schedule=cosine", "ppo.clip_schedule must be one of 'constant', 'linear'"),
+    ("pome.frame_prediction=new", "(did you mean 'newest'?)"),
+    ("env.vectorization=asnyc", "(did you mean 'async'"),
     ("ppo.total_timesteps=10", "less than one rollout"),
-    ("device=tpu", "device must be"),
+    ("device=tpu", "device must be one of 'auto', 'cpu', 'cuda' (or 'cuda:N')"),
 ])
 def test_bad_overrides(override: str, message: str):
-    with pytest.raises(UserError, match=message.replace("(", r"\(")):
+    with pytest.raises(UserError, match=re.escape(message)):
         C.resolve("cartpole-ppo", [override])
+
+
+def test_cuda_devices_by_index_are_accepted():
+    assert C.resolve("cartpole-ppo", ["device=cuda:1"]).device == "cuda:1"
 
 
 def test_every_field_has_a_doc():
@@ -74,7 +84,8 @@ def test_every_field_has_a_doc():
 
 
 def test_presets_ship_in_the_wheel(tmp_path: Path):
-    """A non-editable install finds the presets and the paper's tables as package data."""
+    """A non-editable install finds the presets, the bases they build on and the paper's
+    tables as package data."""
     proc = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
          "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True, timeout=300)
@@ -83,14 +94,14 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
     assert proc.returncode == 0, proc.stderr
     (wheel,) = tmp_path.glob("pome_rl-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    for preset in C.preset_names():
+    for preset in C.preset_names() + C.base_names():
         assert f"pome_cli/presets/{preset}.yaml" in names
     assert "pome_cli/paper_data/table1_ppo_vs_pome_decay.csv" in names
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
     code = ("import pome_cli.runs.config as C, pome_cli.envs.factory as E; "
             f"assert C.__file__.startswith({str(unpacked)!r}), C.__file__; "
-            "print(len(C.preset_names()), len(E.paper_games()))")
+            "print(len([C.resolve(n) for n in C.preset_names()]), len(E.paper_games()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(unpacked)},
                          timeout=120)
@@ -101,7 +112,7 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
 def test_precision_auto_means_bf16_only_on_native_bf16_hardware():
     import torch
 
-    from pome_cli.learning.learner import native_bf16, resolve_precision
+    from pome_cli.runs.runtime import native_bf16, resolve_precision
 
     cpu = torch.device("cpu")
     assert native_bf16(cpu, "flags : fpu sse avx512f amx_bf16 amx_tile")

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli.experiments.sweep import SweepRecord, build_plan
+from pome_cli.experiments.sweep.plan import build_plan
+from pome_cli.experiments.sweep.state import SweepRecord
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.errors import UserError
 from tests.helpers import pome_in_process

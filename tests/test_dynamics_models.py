@@ -10,9 +10,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 
+from tests.toy_envs import ToyVectorEnv
 from wrappers import (
     FrameDynamicsModel,
     GridDynamicsModel,
@@ -132,79 +131,9 @@ def test_frame_prediction_option_reaches_the_default_model() -> None:
     assert isinstance(model, FrameDynamicsModel) and model.predict == "all"
 
 
-# --------------------------------------------------------------------- learning envs
-class DeterministicEnv(VectorEnv):
-    """A deterministic vector env; ``kind="vector"``: 3-d float states, ``kind="grid"``: a
-    pixel walking on a ``10×10×2`` boolean grid (channel 1 a fixed wall pattern).
-
-    Episodes truncate every 12 steps (SAME_STEP autoreset, Gymnasium-style ``final_obs``).
-    """
-
-    def __init__(self, kind: str, num_envs: int = 4) -> None:
-        self.kind = kind
-        self.num_envs = num_envs
-        if kind == "vector":
-            self.single_observation_space = spaces.Box(-5.0, 5.0, (3,), np.float32)
-        else:
-            self.single_observation_space = spaces.Box(0, 1, (10, 10, 2), bool)
-        self.single_action_space = spaces.Discrete(4)
-        self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.action_space = batch_space(self.single_action_space, num_envs)
-        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
-
-    def _start(self, i: int) -> np.ndarray:
-        if self.kind == "vector":
-            return np.array([0.5 - 0.2 * i, 0.1 * i, -0.3], np.float32)
-        return np.array([i % 10, (3 * i) % 10])
-
-    def _render(self, state: np.ndarray) -> np.ndarray:
-        if self.kind == "vector":
-            return state.astype(np.float32)
-        grid = np.zeros((10, 10, 2), bool)
-        grid[int(state[0]), int(state[1]), 0] = True
-        grid[::3, 5, 1] = True
-        return grid
-
-    def _next(self, state: np.ndarray, a: int) -> np.ndarray:
-        if self.kind == "vector":
-            push = np.array(
-                [[0.1, 0.0, 0.0], [-0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [0.0, -0.1, 0.05]]
-            )[a]
-            return (0.9 * state + push + 0.05 * np.roll(state, 1)).astype(np.float32)
-        moves = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
-        return (state + moves[a]) % 10
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        self.states = [self._start(i) for i in range(self.num_envs)]
-        self.elapsed = 0
-        return np.stack([self._render(s) for s in self.states]), {}
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        self.elapsed += 1
-        truncated = np.full(self.num_envs, self.elapsed % 12 == 0)
-        rewards = np.zeros(self.num_envs, np.float32)
-        final_obs = np.full(self.num_envs, None, dtype=object)
-        for i, a in enumerate(np.asarray(actions)):
-            nxt = self._next(self.states[i], int(a))
-            rewards[i] = float(a == 2) - 0.5 * float(a == 3)
-            if truncated[i]:
-                final_obs[i] = self._render(nxt)
-                nxt = self._start(i)
-            self.states[i] = nxt
-        info: dict[str, Any] = {}
-        if truncated.any():
-            info = {"final_obs": final_obs, "_final_obs": truncated.copy()}
-        obs = np.stack([self._render(s) for s in self.states])
-        no = np.zeros(self.num_envs, bool)
-        return obs, rewards, no, truncated, info
-
-
+# ------------------------------------- learning on ToyVectorEnv.walker (vector and grid)
 def model_losses(kind: str, num_rollouts: int, **kwargs: Any) -> list[tuple[float, float]]:
-    env = DeterministicEnv(kind)
+    env = ToyVectorEnv.walker(kind)
     wrapper = PomeVectorWrapper(
         env,
         lambda obs: obs.flatten(1).sum(1) * 0.01,
@@ -230,7 +159,7 @@ def model_losses(kind: str, num_rollouts: int, **kwargs: Any) -> list[tuple[floa
     "kind,model_type", [("vector", VectorDynamicsModel), ("grid", GridDynamicsModel)]
 )
 def test_default_model_loss_falls_on_a_deterministic_env(kind: str, model_type: type) -> None:
-    env = DeterministicEnv(kind)
+    env = ToyVectorEnv.walker(kind)
     assert isinstance(
         build_dynamics_model(env.single_observation_space, env.single_action_space), model_type
     )
@@ -253,7 +182,7 @@ def test_default_model_loss_falls_on_a_deterministic_env(kind: str, model_type: 
 
 
 def test_frozen_default_model_does_not_learn() -> None:
-    env = DeterministicEnv("vector")
+    env = ToyVectorEnv.walker("vector")
     wrapper = PomeVectorWrapper(env, lambda obs: obs.sum(1), num_steps=8, model_epochs=0, seed=0)
     assert wrapper.dynamics_model is not None
     before = {k: v.clone() for k, v in wrapper.dynamics_model.state_dict().items()}

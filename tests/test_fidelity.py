@@ -18,12 +18,14 @@ from gymnasium.vector.utils import batch_space
 from pome_cli.envs.env_wrappers import AtariLearningSignals
 from pome_cli.envs.factory import episode_frame_cap, make_envs
 from pome_cli.learning.agents import build_agent
-from pome_cli.learning.learner import StopFlag, Trainer
+from pome_cli.learning.learner import Trainer
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.config import EnvConfig
-from pome_cli.runs.progress import format_eta
+from pome_cli.runs.formatting import clock
 from pome_cli.runs.run_logger import RunLogger
+from pome_cli.runs.runtime import StopFlag
+from tests.toy_envs import ToyVectorEnv
 from wrappers import FORCED_ACTION_KEY, PomeVectorWrapper
 from wrappers.dynamics_models import FrameDynamicsModel, GridDynamicsModel, VectorDynamicsModel
 
@@ -65,28 +67,12 @@ def test_reward_loss_does_not_reach_the_transition_network(kind: str) -> None:
         assert p.grad is None or torch.count_nonzero(p.grad) == 0
 
 
-class _OneStepEnv(VectorEnv):
-    """SAME_STEP vector env of float (2, 3) states: next = s + 1 + a, reward a; never ends."""
-
-    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.SAME_STEP}
-
-    def __init__(self, num_envs: int = 2) -> None:
-        self.num_envs = num_envs
-        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (2, 3), np.float32)
-        self.single_action_space = gym.spaces.Discrete(2)
-        self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.action_space = batch_space(self.single_action_space, num_envs)
-        self.state = np.zeros((num_envs, 2, 3), np.float32)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        self.state = np.arange(self.num_envs * 6, dtype=np.float32).reshape(-1, 2, 3) / 10
-        return self.state.copy(), {}
-
-    def step(self, actions):
-        actions = np.asarray(actions)
-        self.state = self.state + 1.0 + actions[:, None, None]
-        false = np.zeros(self.num_envs, bool)
-        return self.state.copy(), actions.astype(np.float32), false, false, {}
+def _one_step_env(num_envs: int = 2) -> ToyVectorEnv:
+    """Float (2, 3) states: next = s + 1 + a, reward a; never ends (SAME_STEP)."""
+    return ToyVectorEnv(
+        gym.spaces.Box(-np.inf, np.inf, (2, 3), np.float32), gym.spaces.Discrete(2),
+        start=lambda i, e: np.arange(6 * i, 6 * i + 6, dtype=np.float32).reshape(2, 3) / 10,
+        dynamics=lambda i, s, a: (s + 1.0 + a, a), schedules=((),) * num_envs)
 
 
 class _ZeroModel(torch.nn.Module):
@@ -102,7 +88,7 @@ class _ZeroModel(torch.nn.Module):
 
 def test_model_loss_is_the_squared_error_summed_over_the_state() -> None:
     """L_T = mean over samples of ‖s_{t+1} − T̂‖², summed over the 6 state entries."""
-    envs = PomeVectorWrapper(_OneStepEnv(), lambda o: torch.zeros(len(o)), num_steps=3,
+    envs = PomeVectorWrapper(_one_step_env(), lambda o: torch.zeros(len(o)), num_steps=3,
                              dynamics_model=_ZeroModel(), model_epochs=0, seed=0)
     envs.reset(seed=0)
     actions = [np.array([0, 1]), np.array([1, 1]), np.array([0, 0])]
@@ -383,7 +369,7 @@ def test_a_checkpoint_holding_a_pickled_object_is_refused(pome, tmp_path: Path,
                                            (86_400 + 3_661, "1d 01:01:01"),
                                            (float("nan"), "—"), (math.inf, "—")])
 def test_eta_is_a_clock(seconds: float, text: str) -> None:
-    assert format_eta(seconds) == text
+    assert clock(seconds) == text
 
 
 def test_inference_mode_loop_still_trains_the_model() -> None:

@@ -11,12 +11,10 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 from torch import nn
 
+from tests.toy_envs import ToyVectorEnv
 from wrappers import (
-    FORCED_ACTION_KEY,
     DynamicsModelTrainer,
     FrameDynamicsModel,
     GridDynamicsModel,
@@ -34,101 +32,6 @@ TIMING_KEYS = ("model_train_time_s", "advantage_time_s", "wrapper_time_s")
 
 
 # --------------------------------------------------------------------------- helpers
-class ToyEnv(VectorEnv):
-    """3 envs, 2-d float states, 3 actions; env ``i``'s episodes last ``3 + i`` steps and end
-    terminated and truncated in turn. Env 0 reports a forced action every 4th step.
-
-    ``mode="same"``: SAME_STEP autoreset with a Gymnasium ``final_obs`` object array;
-    ``mode="next"``: NEXT_STEP (the step after an episode end is the reset, reward 0).
-    """
-
-    def __init__(self, mode: str) -> None:
-        self.mode = mode
-        self.num_envs = 3
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
-        self.single_action_space = spaces.Discrete(3)
-        self.observation_space = batch_space(self.single_observation_space, 3)
-        self.action_space = batch_space(self.single_action_space, 3)
-        self.metadata = {
-            "autoreset_mode": AutoresetMode.SAME_STEP if mode == "same" else AutoresetMode.NEXT_STEP
-        }
-
-    def _start(self, i: int) -> np.ndarray:
-        return np.array([0.1 * i + 0.3 * self.episode[i], -0.2 * i], dtype=np.float32)
-
-    def reset(self, *, seed: Any = None, options: Any = None) -> tuple[np.ndarray, dict]:
-        self.episode = np.zeros(3, dtype=np.int64)
-        self.elapsed = np.zeros(3, dtype=np.int64)
-        self.needs_reset = np.zeros(3, dtype=bool)
-        self.steps = 0
-        self.state = np.stack([self._start(i) for i in range(3)])
-        return self.state.copy(), {}
-
-    def step(self, actions: np.ndarray) -> tuple[Any, ...]:
-        self.steps += 1
-        rewards = np.zeros(3, dtype=np.float32)
-        terminated, truncated = np.zeros(3, dtype=bool), np.zeros(3, dtype=bool)
-        finals = np.empty(3, dtype=object)
-        for i in range(3):
-            if self.needs_reset[i]:
-                self.needs_reset[i] = False
-                self.state[i] = self._start(i)
-                continue
-            a = float(actions[i])
-            s = self.state[i]
-            nxt = np.array([0.9 * s[0] + 0.2 * a, 0.5 * s[1] - 0.1 * a + 0.05], dtype=np.float32)
-            rewards[i] = a - s[0]
-            self.elapsed[i] += 1
-            if self.elapsed[i] == 3 + i:
-                ends = terminated if self.episode[i] % 2 == 0 else truncated
-                ends[i] = True
-                self.episode[i] += 1
-                self.elapsed[i] = 0
-                if self.mode == "same":
-                    finals[i] = nxt
-                    self.state[i] = self._start(i)
-                else:
-                    self.state[i] = nxt
-                    self.needs_reset[i] = True
-            else:
-                self.state[i] = nxt
-        info: dict[str, Any] = {FORCED_ACTION_KEY: np.array([self.steps % 4 == 0, False, False])}
-        dones = terminated | truncated
-        if self.mode == "same" and dones.any():
-            info["final_obs"], info["_final_obs"] = finals, dones
-        return self.state.copy(), rewards, terminated, truncated, info
-
-
-class FrameStackEnv(VectorEnv):
-    """2 envs of random channels-last uint8 frame stacks ``(84, 84, 4)``, SAME_STEP."""
-
-    def __init__(self) -> None:
-        self.num_envs = 2
-        self.single_observation_space = spaces.Box(0, 255, (84, 84, 4), np.uint8)
-        self.single_action_space = spaces.Discrete(4)
-        self.observation_space = batch_space(self.single_observation_space, 2)
-        self.action_space = batch_space(self.single_action_space, 2)
-        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
-        self.rng = np.random.default_rng(0)
-
-    def _frames(self) -> np.ndarray:
-        return self.rng.integers(0, 256, (2, 84, 84, 4), dtype=np.uint8)
-
-    def reset(self, *, seed: Any = None, options: Any = None) -> tuple[np.ndarray, dict]:
-        self.t = 0
-        return self._frames(), {}
-
-    def step(self, actions: np.ndarray) -> tuple[Any, ...]:
-        self.t += 1
-        obs = self._frames()
-        truncated = np.array([self.t % 3 == 0, False])
-        info: dict[str, Any] = {}
-        if truncated.any():
-            info = {"final_obs": obs.copy(), "_final_obs": truncated.copy()}
-            obs = self._frames()
-        return obs, np.ones(2, np.float32), np.zeros(2, bool), truncated, info
-
-
 class LinearModel(nn.Module):
     """``T̂(s, a) = s W + b_a``, ``r̂ = s·w + c_a`` with seeded weights."""
 
@@ -274,7 +177,7 @@ def record(
     """Runs the wrapper; returns it, what the test saw per rollout, the infos, and per
     rollout what the wrapper passed to compute_pome (rollout, model and trainer state)."""
     wrapper = PomeVectorWrapper(
-        ToyEnv(mode),
+        ToyVectorEnv.forced_actions(mode),
         value_fn,
         num_steps=5,
         gamma=GAMMA,
@@ -324,7 +227,7 @@ def record(
     return wrapper, seen, infos, captured
 
 
-@pytest.mark.parametrize("mode", ["same", "next"])
+@pytest.mark.parametrize("mode", ["same_step_object", "next_step"])
 @pytest.mark.parametrize("target", ["pome", "model_based", "model_free"])
 def test_compute_pome_on_the_recorded_rollout_is_the_wrappers_info(
     mode: str, target: str, monkeypatch: pytest.MonkeyPatch
@@ -357,7 +260,7 @@ def test_compute_pome_on_the_recorded_rollout_is_the_wrappers_info(
 
 
 def test_as_info_keys_are_the_wrappers_info_keys(monkeypatch: pytest.MonkeyPatch) -> None:
-    _, _, infos, _ = record("same", "pome", monkeypatch, rollouts=1)
+    _, _, infos, _ = record("same_step_object", "pome", monkeypatch, rollouts=1)
     result = compute_pome(hand_rollout(), **kwargs(LinearModel()))
     assert list(result.as_info()) == list(infos[0])
     assert list(result.to_numpy()) == list(infos[0])
@@ -365,7 +268,7 @@ def test_as_info_keys_are_the_wrappers_info_keys(monkeypatch: pytest.MonkeyPatch
 
 
 def test_wrapper_time_is_measured_on_a_rollout_ending_step() -> None:
-    wrapper = PomeVectorWrapper(ToyEnv("same"), value_fn, num_steps=3, seed=0)
+    wrapper = PomeVectorWrapper(ToyVectorEnv.forced_actions(), value_fn, num_steps=3, seed=0)
     wrapper.reset(seed=0)
     for t in range(3):
         *_, info = wrapper.step(np.zeros(3, dtype=np.int64))
@@ -378,8 +281,8 @@ def test_wrapper_time_is_measured_on_a_rollout_ending_step() -> None:
 
 
 def test_wrapper_settings_reach_the_trainer() -> None:
-    wrapper = PomeVectorWrapper(ToyEnv("same"), value_fn, num_steps=3, model_lr=1e-3, seed=0,
-                                dynamics_model=LinearModel())
+    wrapper = PomeVectorWrapper(ToyVectorEnv.forced_actions(), value_fn, num_steps=3,
+                                model_lr=1e-3, seed=0, dynamics_model=LinearModel())
     trainer = wrapper.trainer
     assert trainer is not None and trainer.model is wrapper.dynamics_model
     assert wrapper.model_optimizer is trainer.optimizer
@@ -394,7 +297,8 @@ def test_wrapper_settings_reach_the_trainer() -> None:
     assert set(wrapper.state_dict()) == {
         "dynamics_model", "model_optimizer", "alpha", "model_lr", "generator"
     }
-    free = PomeVectorWrapper(ToyEnv("same"), value_fn, target="model_free", model_epochs=2)
+    free = PomeVectorWrapper(ToyVectorEnv.forced_actions(), value_fn, target="model_free",
+                             model_epochs=2)
     assert free.trainer is None and free.model_optimizer is None and free.model_epochs == 2
     free.load_state_dict(free.state_dict())
 
@@ -510,8 +414,8 @@ def test_build_dynamics_model_layouts() -> None:
 
 def test_wrapper_on_a_channels_last_frame_stack_env() -> None:
     wrapper = PomeVectorWrapper(
-        FrameStackEnv(), lambda obs: obs.mean(dim=(1, 2, 3)) / 255.0, num_steps=4, seed=0,
-        model_epochs=1, model_minibatches=2,
+        ToyVectorEnv.noise_frames(), lambda obs: obs.mean(dim=(1, 2, 3)) / 255.0, num_steps=4,
+        seed=0, model_epochs=1, model_minibatches=2,
     )
     model = wrapper.dynamics_model
     assert isinstance(model, FrameDynamicsModel) and model.layout == "HWC"

@@ -14,8 +14,10 @@ import pytest
 import torch
 from scipy.stats import chisquare
 
-from pome_cli.learning.learner import Trainer, sample_actions
+from pome_cli.learning.learner import Trainer
 from pome_cli.learning.ppo_loss import ppo_loss
+from pome_cli.learning.rollout import RolloutBuffers
+from pome_cli.learning.sampling import sample_actions
 from pome_cli.runs import config as config_mod
 
 CLIP = 0.2
@@ -253,7 +255,9 @@ def test_trainer_update_is_one_adam_step_on_reference_loss() -> None:
         ref_agent = copy.deepcopy(trainer.agent)
         ref_opt = torch.optim.Adam(ref_agent.parameters(), lr=lr, eps=ppo.adam_eps)
 
-        stats = trainer._update(obs_buf, actions_buf, logprobs_buf, logits_buf, rollout, CLIP)
+        buffers = RolloutBuffers(obs=obs_buf, actions=actions_buf, logprobs=logprobs_buf,
+                                 logits=logits_buf)
+        stats = trainer._update(buffers, rollout, CLIP)
 
         logits, new_values = ref_agent(obs_buf.reshape(batch, 4))
         inp = {
@@ -281,8 +285,7 @@ def test_trainer_update_is_one_adam_step_on_reference_loss() -> None:
             _close(p.grad, q.grad.numpy(), rtol=1e-4, atol=1e-7)
             _close(p, q.detach().numpy(), rtol=1e-5, atol=1e-7)
         for key in TERMS:
-            stat = "losses/kl_penalty" if key == "kl" else f"losses/{key}"
-            _close(stats[stat], ref[key])
+            _close(stats["kl_penalty" if key == "kl" else key], ref[key])
     finally:
         trainer.close()
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pome_cli.experiments.report import paper_table, write_report
-from pome_cli.experiments.sweep import sweep_lock
+from pome_cli.experiments.sweep.lock import sweep_lock
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.run_logger import METRIC_COLUMNS
 from tests.helpers import pome_in_process, run_pome
@@ -213,6 +213,8 @@ def test_report_numbers_equal_those_computed_from_episodes(atari_dir, tmp_path):
     assert f"PPO model-based > PPO on {model_based} of 49 (Table 2)" in md
     for png in ("curves_Seaquest.png", "curves_Pong.png", "relative_improvement.png"):
         assert (tmp_path / "out" / "plots" / png).read_bytes()[:8] == PNG
+    # The plots are drawn without pyplot: the report chooses no backend for the process.
+    assert "matplotlib.pyplot" not in sys.modules
 
 
 def test_paper_columns_equal_the_shipped_tables(atari_dir, tmp_path):
@@ -261,6 +263,7 @@ def test_a_running_sweep_reports_its_running_runs(tmp_path):
 def test_without_matplotlib_the_report_skips_the_plots(atari_dir, tmp_path, monkeypatch):
     root, _ = atari_dir
     monkeypatch.setitem(sys.modules, "matplotlib", None)
+    monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
     code, _, err = pome_in_process("report", str(root), "--out", str(tmp_path / "o"))
     assert code == 0, err
     assert 'matplotlib is not installed' in err and 'pip install "pome-rl[sweep]"' in err

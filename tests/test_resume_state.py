@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ import torch
 from pome_cli.learning.learner import Trainer
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
+from pome_cli.runs.metrics import IterationMetrics
 from pome_cli.runs.run_dir import create_run_dir
 from pome_cli.runs.run_logger import RunLogger
 from tests.helpers import run_pome
@@ -99,7 +101,7 @@ def differences(a: Any, b: Any, where: str = "") -> list[str]:
     return [] if same else [f"{where}: {a!r} vs {b!r}"]
 
 
-def stable(metrics: dict[str, Any]) -> dict[str, Any]:
+def stable(metrics: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in metrics.items() if k not in VOLATILE}
 
 
@@ -128,7 +130,8 @@ trainer.load_state_dict(state)
 loaded = live_state(trainer)
 rows = []
 logger = new_logger(run_dir, trainer)
-result = trainer.train(run_dir, logger, max_iterations=1, on_iteration=rows.append)
+result = trainer.train(run_dir, logger, max_iterations=1,
+                       on_iteration=lambda metrics: rows.append(dict(metrics)))
 logger.close()
 trainer.close()
 torch.save({"fresh": fresh, "loaded": loaded, "rows": rows, "status": result.status,
@@ -178,7 +181,7 @@ def test_a_reloaded_trainer_restores_everything_and_continues_identically(tmp_pa
                 differences(child["loaded"][name], paused[name], name)[:5])
 
         # Iteration K + 1: continued in this process, and in the reloaded one.
-        rows: list[dict[str, Any]] = []
+        rows: list[IterationMetrics] = []
         result = trainer.train(tmp_path / "run", logger, max_iterations=1,
                                on_iteration=rows.append)
         assert result.status == child["status"] == "paused"

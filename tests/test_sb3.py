@@ -13,6 +13,7 @@ import importlib.util
 import subprocess
 import sys
 from collections import deque
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -47,9 +48,12 @@ POME_KEYS = (
 
 
 @pytest.fixture(autouse=True)
-def _one_thread() -> None:
-    """Small SB3 nets are fastest on one thread (the conftest restores the count)."""
+def _one_thread() -> Iterator[None]:
+    """Small SB3 nets are fastest on one thread; the count is restored after each test."""
+    previous = torch.get_num_threads()
     torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
 
 
 class Capture(BaseCallback):

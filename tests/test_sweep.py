@@ -15,18 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from pome_cli.experiments.sweep import (
-    LOCK_FILE,
-    Plan,
-    classify_exit,
-    fmt_duration,
-    is_locked,
-    parse_address,
-    read_last_row,
-    split_list,
-)
+from pome_cli.experiments.sweep.lock import LOCK_FILE, is_locked
+from pome_cli.experiments.sweep.outcome import classify_exit
+from pome_cli.experiments.sweep.plan import Plan, split_list
+from pome_cli.experiments.sweep.ray_backend import parse_address
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.formatting import duration
+from pome_cli.runs.run_state import read_last_row
 from tests.helpers import pome_in_process, run_pome
 
 # Tests that start Ray (in this process or in a subprocess) fail alone if Ray hangs.
@@ -130,6 +126,8 @@ def test_sweep_finishes_every_run(finished_sweep):
     assert sorted(data["runs"]) == sorted(KEYS)
     for entry in data["runs"].values():
         assert (entry["state"], entry["action"], entry["attempts"]) == ("finished", "new", 1)
+        assert [(a["attempt"], a["state"], a["returncode"]) for a in entry["history"]] == [
+            (1, "finished", 0)]
         assert entry["steps"] == entry["total_steps"] == 1024
         assert entry["sps"] > 0
     from pome_cli.runs.run_dir import load_run_config
@@ -162,6 +160,7 @@ def test_rerun_starts_nothing_and_a_deleted_final_resumes_only_that_run(finished
     assert changed and all(k.startswith((target, f"logs/{target}")) for k in changed), changed
     runs = state(sweep_dir)["runs"]
     assert (runs[target]["action"], runs[target]["attempts"]) == ("resume", 2)
+    assert [a["action"] for a in runs[target]["history"]] == ["new", "resume"]
     assert all(runs[k]["attempts"] == 1 for k in KEYS if k != target)
     assert all(r["state"] == "finished" for r in runs.values())
 
@@ -180,6 +179,9 @@ def test_a_failing_run_is_reported_and_the_others_finish(local_ray, tmp_path):
     assert pome["state"] == "failed"
     assert "Invalid learning rate: -1.0" in pome["error"]
     assert "FAILED cartpole-pome/CartPole-v1/seed1" in err
+    # A user error (exit 2) would fail the same way again: not retried, even with retries left.
+    assert pome["attempts"] == 1 and "retry  " not in err
+    assert [(a["attempt"], a["returncode"]) for a in pome["history"]] == [(1, 2)]
     (line,) = [ln for ln in out.splitlines() if "failed: cartpole-pome/CartPole-v1/seed1: " in ln]
     assert "Invalid learning rate: -1.0" in line, out
     # Rerunning retries the failed run only.
@@ -257,6 +259,7 @@ def test_sigterm_of_the_driver_exits_143_with_every_runs_latest_written(tmp_path
         assert checkpoint["global_step"] == int(last["global_step"]) > 0
         assert checkpoint["iteration"] == int(last["iteration"]) < 8000
         assert runs[key]["state"] == "interrupted", runs[key]
+        assert runs[key]["history"][-1]["state"] == "interrupted"
         assert runs[key]["steps"] == checkpoint["global_step"]
 
 
@@ -264,7 +267,7 @@ def test_a_locked_directory_is_refused_in_one_line(tmp_path):
     pytest.importorskip("ray")
     out_dir = tmp_path / "out"
     out_dir.mkdir()
-    # Hold the lock as a running driver does (pome_cli.experiments.sweep.sweep_lock).
+    # Hold the lock as a running driver does (pome_cli.experiments.sweep.lock.sweep_lock).
     with (out_dir / LOCK_FILE).open("a+") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         lock.write("12345@elsewhere\n")
@@ -323,6 +326,7 @@ def test_paper49_expands_to_the_papers_games(tmp_path):
     (["env.id=Pong"], "the sweep sets env.id itself; use --envs"),
     (["--seeds", "1,x"], "--seeds: 'x' is not an integer"),
     (["--cpus-per-run", "0"], "--cpus-per-run must be > 0"),
+    (["--max-retries", "-1"], "--max-retries must be >= 0, got -1"),
     (["--address", "nohostport:"], "--address 'nohostport:'"),
 ])
 def test_bad_input_exits_2_before_anything_starts(tmp_path, args, message):
@@ -384,6 +388,7 @@ def test_exit_codes_map_to_states():
     assert classify_exit(130, False, "") == ("interrupted", "stopped by SIGINT")
     assert classify_exit(143, False, "") == ("interrupted", "stopped by SIGTERM")
     assert classify_exit(-9, False, "") == ("failed", "killed by SIGKILL")
+    assert classify_exit(-15, False, "") == ("interrupted", "stopped by SIGTERM")
     assert classify_exit(2, False, "x\nerror: bad thing\n\n") == ("failed", "error: bad thing")
 
 
@@ -401,6 +406,6 @@ def test_addresses_and_durations():
     assert parse_address("10.0.0.5:6379") == ("10.0.0.5", 6379)
     assert parse_address("ray://head") == ("head", 10001)
     assert parse_address("head") == ("head", 6379)
-    assert [fmt_duration(s) for s in (5, 125, 7300, 200000)] == ["5s", "2m 05s", "2h 01m",
-                                                                  "2d 07h"]
-    assert fmt_duration(float("nan")) == "—"
+    assert [duration(s) for s in (5, 125, 7300, 200000)] == ["5s", "2m 05s", "2h 01m",
+                                                              "2d 07h"]
+    assert duration(float("nan")) == "—"

@@ -24,11 +24,10 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from tests.toy_envs import JUNK, Schedule, ToyVectorEnv
 from wrappers import PomeVectorWrapper
 
 GAMMA = 0.9
@@ -37,7 +36,6 @@ ALPHA = 0.5
 NUM_STEPS = 5
 NUM_ENVS = 4
 NUM_ROLLOUTS = 3
-JUNK = 1e6
 TOL = {"rtol": 1e-5, "atol": 1e-5}
 
 MODES = ("next_step", "same_step_dense")
@@ -55,7 +53,7 @@ ARRAY_FIELDS = (
 )
 
 # Per env: a cycle of episodes, each (length in transitions, how it ends).
-SCHEDULES: tuple[tuple[tuple[int, str], ...], ...] = (
+SCHEDULES: tuple[Schedule, ...] = (
     ((3, "terminated"), (4, "truncated")),
     ((2, "truncated"), (5, "terminated")),
     ((4, "terminated"), (3, "truncated")),
@@ -64,84 +62,6 @@ SCHEDULES: tuple[tuple[tuple[int, str], ...], ...] = (
 
 
 # --------------------------------------------------------------------------- environment
-class DenseToyEnv(VectorEnv):
-    """Deterministic vector env: 2-d float observation, 3 discrete actions.
-
-    ``"next_step"``: the step after an episode end is the reset (reward 0). ``"same_step_dense"``:
-    the reset happens in the step that ends the episode, and ``info["final_obs"]`` is a dense
-    ``(num_envs, 2)`` array (junk in the rows of envs that did not end) with the ``_final_obs``
-    mask, the way ale-py's ``AtariVectorEnv`` reports final observations.
-    """
-
-    def __init__(self, mode: str, schedules: tuple[tuple[tuple[int, str], ...], ...] = SCHEDULES):
-        assert mode in MODES
-        self.mode = mode
-        self.schedules = schedules
-        self.num_envs = len(schedules)
-        self.single_observation_space = spaces.Box(-50.0, 50.0, (2,), np.float32)
-        self.single_action_space = spaces.Discrete(3)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        autoreset = AutoresetMode.NEXT_STEP if mode == "next_step" else AutoresetMode.SAME_STEP
-        self.metadata = {"autoreset_mode": autoreset}
-
-    def _reset_obs(self, i: int) -> np.ndarray:
-        e = float(self._episode[i])
-        return np.array([0.3 * i - 0.2 + 0.11 * e, -0.4 + 0.17 * i + 0.05 * e], np.float32)
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        n = self.num_envs
-        self._episode = np.zeros(n, dtype=np.int64)
-        self._elapsed = np.zeros(n, dtype=np.int64)
-        self._needs_reset = np.zeros(n, dtype=bool)
-        self._state = np.stack([self._reset_obs(i) for i in range(n)])
-        return self._state.copy(), {}
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        n = self.num_envs
-        rewards = np.zeros(n, dtype=np.float32)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        dense = np.full((n, 2), JUNK, dtype=np.float32)
-        for i in range(n):
-            if self._needs_reset[i]:  # NEXT_STEP: this step is the reset
-                self._needs_reset[i] = False
-                self._episode[i] += 1
-                self._elapsed[i] = 0
-                self._state[i] = self._reset_obs(i)
-                continue
-            a = float(actions[i])
-            s = self._state[i].astype(np.float64)
-            rewards[i] = s[0] - 0.5 * s[1] + 0.25 * a + 0.1 * i
-            nxt = np.array(
-                [0.8 * s[0] + 0.1 * (a + 1.0) + 0.02 * i, 0.9 * s[1] - 0.15 * a + 0.3],
-                np.float32,
-            )
-            self._elapsed[i] += 1
-            cycle = self.schedules[i]
-            length, how = cycle[int(self._episode[i]) % len(cycle)]
-            if self._elapsed[i] == length:
-                terminated[i] = how == "terminated"
-                truncated[i] = how == "truncated"
-            if (terminated[i] or truncated[i]) and self.mode == "same_step_dense":
-                dense[i] = nxt
-                self._episode[i] += 1
-                self._elapsed[i] = 0
-                self._state[i] = self._reset_obs(i)
-            else:
-                self._state[i] = nxt
-                self._needs_reset[i] = bool(terminated[i] or truncated[i])
-        info: dict[str, Any] = {}
-        done = terminated | truncated
-        if self.mode == "same_step_dense" and done.any():
-            info = {"final_obs": dense, "_final_obs": done.copy()}
-        return self._state.copy(), rewards, terminated, truncated, info
-
-
 def toy_actions(step: int, num_envs: int) -> np.ndarray:
     return np.array([(7 * step + 3 * i + step // 2) % 3 for i in range(num_envs)], np.int64)
 
@@ -323,7 +243,7 @@ def make(mode: str, **kwargs: Any) -> PomeVectorWrapper:
     }
     options.update(kwargs)
     value_fn = options.pop("value_fn", None) or ValueFn()
-    return PomeVectorWrapper(DenseToyEnv(mode), value_fn, **options)
+    return PomeVectorWrapper(ToyVectorEnv.affine(mode, SCHEDULES), value_fn, **options)
 
 
 # ------------------------------------------------------------------------- the reference
@@ -443,7 +363,7 @@ def test_the_scenario_covers_every_case(mode: str) -> None:
             for t, i in zip(*np.nonzero(d["truncated"][:-1]), strict=True)
         ]
         assert gaps and min(gaps) > 0.05
-        env = DenseToyEnv(mode)
+        env = ToyVectorEnv.affine(mode, SCHEDULES)
         env.reset()
         junk_seen = False
         for step in range(NUM_ROLLOUTS * NUM_STEPS):

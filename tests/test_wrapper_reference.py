@@ -22,11 +22,10 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from tests.toy_envs import JUNK, MODES, Schedule, ToyVectorEnv
 from wrappers import PomeVectorWrapper
 
 GAMMA = 0.9
@@ -35,9 +34,6 @@ ALPHA = 0.5
 NUM_STEPS = 5
 NUM_ROLLOUTS = 5
 NUM_ENVS = 3
-JUNK = 1e6
-
-MODES = ("same_step_object", "same_step_dense", "next_step")
 
 ARRAY_FIELDS = (
     "advantages",
@@ -52,7 +48,7 @@ ARRAY_FIELDS = (
 )
 
 # Per env: a cycle of episodes, each (length in transitions, how it ends).
-SCHEDULES: tuple[tuple[tuple[int, str], ...], ...] = (
+SCHEDULES: tuple[Schedule, ...] = (
     ((3, "terminated"), (5, "truncated"), (2, "terminated")),
     ((4, "truncated"), (6, "terminated"), (1, "truncated")),
     ((7, "terminated"), (2, "truncated")),
@@ -60,102 +56,10 @@ SCHEDULES: tuple[tuple[tuple[int, str], ...], ...] = (
 
 
 # --------------------------------------------------------------------------- environment
-class ToyVectorEnv(VectorEnv):
-    """Deterministic vector env with a 2-d float observation and 3 discrete actions.
-
-    ``mode`` is ``"same_step_object"`` (Gymnasium-style ``final_obs`` object array plus its
-    ``_final_obs`` mask), ``"same_step_dense"`` (a dense ``final_obs`` array without a mask,
-    like ale-py's ``AtariVectorEnv``; rows of envs that did not end hold junk) or
-    ``"next_step"`` (the step after an episode end returns the reset observation, reward 0).
-    """
-
-    def __init__(
-        self,
-        mode: str,
-        schedules: tuple[tuple[tuple[int, str], ...], ...] = SCHEDULES,
-    ) -> None:
-        assert mode in MODES
-        self.mode = mode
-        self.schedules = schedules
-        self.num_envs = len(schedules)
-        self.single_observation_space = spaces.Box(-50.0, 50.0, (2,), np.float32)
-        self.single_action_space = spaces.Discrete(3)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        autoreset = AutoresetMode.NEXT_STEP if mode == "next_step" else AutoresetMode.SAME_STEP
-        self.metadata = {"autoreset_mode": autoreset}
-        self._episode = np.zeros(self.num_envs, dtype=np.int64)
-        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)
-        self._state = np.zeros((self.num_envs, 2), dtype=np.float32)
-        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
-
-    def _reset_obs(self, i: int) -> np.ndarray:
-        e = float(self._episode[i])
-        return np.array([0.3 * i - 0.2 + 0.11 * e, -0.4 + 0.17 * i + 0.05 * e], np.float32)
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        self._episode[:] = 0
-        self._elapsed[:] = 0
-        self._needs_reset[:] = False
-        self._state = np.stack([self._reset_obs(i) for i in range(self.num_envs)])
-        return self._state.copy(), {}
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        n = self.num_envs
-        rewards = np.zeros(n, dtype=np.float32)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        finals: dict[int, np.ndarray] = {}
-        for i in range(n):
-            if self._needs_reset[i]:  # NEXT_STEP: this step is the reset
-                self._needs_reset[i] = False
-                self._episode[i] += 1
-                self._elapsed[i] = 0
-                self._state[i] = self._reset_obs(i)
-                continue
-            a = float(actions[i])
-            s = self._state[i].astype(np.float64)
-            rewards[i] = s[0] - 0.5 * s[1] + 0.25 * a + 0.1 * i
-            nxt = np.array(
-                [0.8 * s[0] + 0.1 * (a + 1.0) + 0.02 * i, 0.9 * s[1] - 0.15 * a + 0.3],
-                np.float32,
-            )
-            self._elapsed[i] += 1
-            cycle = self.schedules[i]
-            length, how = cycle[int(self._episode[i]) % len(cycle)]
-            if self._elapsed[i] == length:
-                terminated[i] = how == "terminated"
-                truncated[i] = how == "truncated"
-            if terminated[i] or truncated[i]:
-                if self.mode == "next_step":
-                    self._state[i] = nxt
-                    self._needs_reset[i] = True
-                else:
-                    finals[i] = nxt
-                    self._episode[i] += 1
-                    self._elapsed[i] = 0
-                    self._state[i] = self._reset_obs(i)
-            else:
-                self._state[i] = nxt
-        info: dict[str, Any] = {"elapsed": self._elapsed.copy()}
-        if finals and self.mode == "same_step_object":
-            final_obs = np.full(n, None, dtype=object)
-            mask = np.zeros(n, dtype=bool)
-            for i, o in finals.items():
-                final_obs[i] = o
-                mask[i] = True
-            info["final_obs"] = final_obs
-            info["_final_obs"] = mask
-        elif finals and self.mode == "same_step_dense":
-            dense = np.full((n, 2), JUNK, dtype=np.float32)
-            for i, o in finals.items():
-                dense[i] = o
-            info["final_obs"] = dense
-        return self._state.copy(), rewards, terminated, truncated, info
+def toy_env(mode: str, schedules: tuple[Schedule, ...] = SCHEDULES) -> ToyVectorEnv:
+    """The affine toy env (:meth:`ToyVectorEnv.affine`) with ``elapsed`` in its step info; in
+    ``"same_step_dense"`` its ``final_obs`` comes without a ``_final_obs`` mask."""
+    return ToyVectorEnv.affine(mode, schedules, final_obs_mask=False, report_elapsed=True)
 
 
 def toy_actions(step: int, num_envs: int) -> np.ndarray:
@@ -247,7 +151,7 @@ def make_wrapper(
         "seed": 0,
     }
     options.update(kwargs)
-    return PomeVectorWrapper(ToyVectorEnv(mode), value_fn or CountingValueFn(), **options)
+    return PomeVectorWrapper(toy_env(mode), value_fn or CountingValueFn(), **options)
 
 
 def run(
@@ -463,7 +367,7 @@ def test_next_step_done_on_last_step_invalidates_step_zero_of_next_rollout() -> 
     # Env 0 ends an episode on every 5th transition: t = 4 of rollout 0 is its end, so
     # t = 0 of rollout 1 is the reset step.
     schedules = (((5, "terminated"),), ((50, "truncated"),))
-    env = ToyVectorEnv("next_step", schedules=schedules)
+    env = toy_env("next_step", schedules)
     wrapper = PomeVectorWrapper(
         env,
         CountingValueFn(),

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
+from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from tests.toy_envs import ToyVectorEnv
 from wrappers import PomeVectorWrapper, pome_math
 
 GAMMA = 0.95
@@ -20,77 +20,7 @@ GAE_LAMBDA = 0.9
 NUM_STEPS = 6
 
 
-# --------------------------------------------------------------------------- environment
-class ChainEnv(VectorEnv):
-    """Deterministic 2-env chain: ``s' = 0.9 s + 0.1 a``, ``r = s_0 + a``.
-
-    Env ``i`` ends its episodes every ``lengths[i]`` transitions, alternately terminated and
-    truncated. ``next_step=True`` gives NEXT_STEP autoreset, else SAME_STEP with a
-    Gymnasium-style ``final_obs`` object array.
-    """
-
-    def __init__(self, lengths: tuple[int, ...] = (3, 4), next_step: bool = False) -> None:
-        self.lengths = lengths
-        self.next_step = next_step
-        self.num_envs = len(lengths)
-        self.single_observation_space = spaces.Box(-10.0, 10.0, (2,), np.float32)
-        self.single_action_space = spaces.Discrete(2)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        mode = AutoresetMode.NEXT_STEP if next_step else AutoresetMode.SAME_STEP
-        self.metadata = {"autoreset_mode": mode}
-
-    def _start(self, i: int) -> np.ndarray:
-        return np.array(
-            [0.1 * i + 0.05 * self.episodes[i], -0.2 + 0.03 * self.episodes[i]], np.float32
-        )
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        self.episodes = np.zeros(self.num_envs, dtype=np.int64)
-        self.elapsed = np.zeros(self.num_envs, dtype=np.int64)
-        self.pending = np.zeros(self.num_envs, dtype=bool)
-        self.state = np.stack([self._start(i) for i in range(self.num_envs)])
-        return self.state.copy(), {}
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        n = self.num_envs
-        rewards = np.zeros(n, np.float32)
-        terminated = np.zeros(n, bool)
-        truncated = np.zeros(n, bool)
-        final_obs = np.full(n, None, dtype=object)
-        for i in range(n):
-            if self.pending[i]:
-                self.pending[i] = False
-                self.episodes[i] += 1
-                self.state[i] = self._start(i)
-                continue
-            a = float(actions[i])
-            rewards[i] = self.state[i, 0] + a
-            nxt = (0.9 * self.state[i] + 0.1 * a).astype(np.float32)
-            self.elapsed[i] += 1
-            if self.elapsed[i] % self.lengths[i] == 0:
-                if (self.elapsed[i] // self.lengths[i]) % 2:
-                    terminated[i] = True
-                else:
-                    truncated[i] = True
-            if (terminated[i] or truncated[i]) and not self.next_step:
-                final_obs[i] = nxt
-                self.episodes[i] += 1
-                self.state[i] = self._start(i)
-            else:
-                self.state[i] = nxt
-                self.pending[i] = bool(terminated[i] or truncated[i])
-        info: dict[str, Any] = {}
-        done = terminated | truncated
-        if done.any() and not self.next_step:
-            info = {"final_obs": final_obs, "_final_obs": done.copy()}
-        return self.state.copy(), rewards, terminated, truncated, info
-
-
+# ----------------------------------- V, a hand-set model and the rollouts of ToyVectorEnv.chain
 def value_fn(obs: torch.Tensor) -> torch.Tensor:
     return 0.8 * obs[:, 0] - 0.6 * obs[:, 1] + 0.1
 
@@ -164,8 +94,9 @@ def model_free_deltas(d: dict[str, np.ndarray], gamma: float) -> np.ndarray:
 
 
 def make(target: str = "pome", alpha: float = 0.1, next_step: bool = False, **kw: Any) -> Any:
+    """The wrapper over :meth:`ToyVectorEnv.chain` (episodes of 3 and 4 transitions)."""
     return PomeVectorWrapper(
-        ChainEnv(next_step=next_step),
+        ToyVectorEnv.chain(mode="next_step" if next_step else "same_step_object"),
         value_fn,
         num_steps=NUM_STEPS,
         gamma=GAMMA,
@@ -302,36 +233,6 @@ def test_discrepancy_and_targets_direct() -> None:
 
 
 # ---------------------------------------------------------- median and clip (via wrapper)
-class TableEnv(VectorEnv):
-    """Episodes that never end; observation ``(t, i)``; reward ``R[t, i]``."""
-
-    def __init__(self, rewards: np.ndarray) -> None:
-        self.table = rewards
-        self.num_envs = rewards.shape[1]
-        self.single_observation_space = spaces.Box(0.0, 100.0, (2,), np.float32)
-        self.single_action_space = spaces.Discrete(2)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
-
-    def _obs(self) -> np.ndarray:
-        return np.array([[self.t, i] for i in range(self.num_envs)], np.float32)
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        self.t = 0
-        return self._obs(), {}
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        rewards = self.table[self.t % len(self.table)].astype(np.float32)
-        self.t += 1
-        no = np.zeros(self.num_envs, bool)
-        return self._obs(), rewards, no, no.copy(), {}
-
-
 class TableModel(nn.Module):
     """``r̂(s_t, a_t) = R̂[t, i]`` read off the observation ``(t, i)``; ``T̂`` irrelevant."""
 
@@ -349,7 +250,7 @@ class TableModel(nn.Module):
 
 def run_table(rewards: np.ndarray, discrepancy: np.ndarray, alpha: float) -> dict[str, Any]:
     """With ``V ≡ 0``: δ = r, Q_b = r̂, ε = |r̂ − r|; so ``r̂ = r + ε`` sets ε exactly."""
-    env = TableEnv(rewards)
+    env = ToyVectorEnv.table(rewards)
     wrapper = PomeVectorWrapper(
         env,
         lambda obs: torch.zeros(obs.shape[0]),
@@ -393,40 +294,6 @@ def test_even_count_median_via_wrapper() -> None:
 
 
 # ------------------------------------------------------------------ arguments refused
-class StubEnv(VectorEnv):
-    """An env with settable spaces, metadata and an info to return."""
-
-    def __init__(
-        self,
-        obs_space: spaces.Space | None = None,
-        action_space: spaces.Space | None = None,
-        metadata: dict[str, Any] | None = None,
-        reset_info: dict[str, Any] | None = None,
-        step_info: dict[str, Any] | None = None,
-    ) -> None:
-        self.num_envs = 2
-        self.single_observation_space = obs_space or spaces.Box(-1.0, 1.0, (3,), np.float32)
-        self.single_action_space = action_space or spaces.Discrete(2)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.metadata = (
-            {"autoreset_mode": AutoresetMode.SAME_STEP} if metadata is None else metadata
-        )
-        self.reset_info = reset_info or {}
-        self.step_info = step_info or {}
-
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        return np.zeros((2, 3), np.float32), dict(self.reset_info)
-
-    def step(
-        self, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        no = np.zeros(2, bool)
-        return np.zeros((2, 3), np.float32), np.zeros(2, np.float32), no, no, dict(self.step_info)
-
-
 def zero_value(obs: torch.Tensor) -> torch.Tensor:
     return torch.zeros(obs.shape[0])
 
@@ -452,25 +319,25 @@ def zero_value(obs: torch.Tensor) -> torch.Tensor:
 )
 def test_bad_arguments_raise(kwargs: dict[str, Any], error: type[Exception], match: str) -> None:
     with pytest.raises(error, match=match):
-        PomeVectorWrapper(StubEnv(), zero_value, **kwargs)
+        PomeVectorWrapper(ToyVectorEnv.stub(), zero_value, **kwargs)
 
 
 def test_boundary_arguments_are_accepted() -> None:
     for gamma, lam in [(0.0, 0.0), (1.0, 1.0)]:
         wrapper = PomeVectorWrapper(
-            StubEnv(), zero_value, gamma=gamma, gae_lambda=lam, num_steps=1, alpha=0.0
+            ToyVectorEnv.stub(), zero_value, gamma=gamma, gae_lambda=lam, num_steps=1, alpha=0.0
         )
         assert (wrapper.gamma, wrapper.gae_lambda, wrapper.num_steps) == (gamma, lam, 1)
-    assert PomeVectorWrapper(StubEnv(), zero_value, num_steps=np.int64(3)).num_steps == 3
+    assert PomeVectorWrapper(ToyVectorEnv.stub(), zero_value, num_steps=np.int64(3)).num_steps == 3
 
 
 def test_value_fn_must_be_callable() -> None:
     with pytest.raises(TypeError, match="value_fn"):
-        PomeVectorWrapper(StubEnv(), 3.0)  # type: ignore[arg-type]
+        PomeVectorWrapper(ToyVectorEnv.stub(), 3.0)  # type: ignore[arg-type]
 
 
 def test_negative_alpha_via_setter() -> None:
-    wrapper = PomeVectorWrapper(StubEnv(), zero_value)
+    wrapper = PomeVectorWrapper(ToyVectorEnv.stub(), zero_value)
     wrapper.alpha = 0.0
     assert wrapper.alpha == 0.0
     with pytest.raises(ValueError, match="alpha"):
@@ -481,10 +348,10 @@ def test_negative_alpha_via_setter() -> None:
 
 
 def test_disabled_autoreset_is_refused() -> None:
-    env = StubEnv(metadata={"autoreset_mode": AutoresetMode.DISABLED})
+    env = ToyVectorEnv.stub(metadata={"autoreset_mode": AutoresetMode.DISABLED})
     with pytest.raises(ValueError, match="DISABLED"):
         PomeVectorWrapper(env, zero_value)
-    env = StubEnv(metadata={})
+    env = ToyVectorEnv.stub(metadata={})
     with pytest.raises(ValueError, match="autoreset_mode"):
         PomeVectorWrapper(env, zero_value)
     with pytest.raises(ValueError, match="DISABLED"):
@@ -494,21 +361,22 @@ def test_disabled_autoreset_is_refused() -> None:
 
 
 def test_string_autoreset_mode_in_metadata() -> None:
-    wrapper = PomeVectorWrapper(StubEnv(metadata={"autoreset_mode": "SameStep"}), zero_value)
+    env = ToyVectorEnv.stub(metadata={"autoreset_mode": "SameStep"})
+    wrapper = PomeVectorWrapper(env, zero_value)
     assert wrapper.autoreset_mode == AutoresetMode.SAME_STEP
 
 
 def test_info_key_clash_on_reset_and_step() -> None:
-    wrapper = PomeVectorWrapper(StubEnv(reset_info={"pome": 1}), zero_value)
+    wrapper = PomeVectorWrapper(ToyVectorEnv.stub(reset_info={"pome": 1}), zero_value)
     with pytest.raises(ValueError, match="info key"):
         wrapper.reset()
-    wrapper = PomeVectorWrapper(StubEnv(step_info={"pome": 1}), zero_value, num_steps=4)
+    wrapper = PomeVectorWrapper(ToyVectorEnv.stub(step_info={"pome": 1}), zero_value, num_steps=4)
     wrapper.reset()
     with pytest.raises(ValueError, match="info key"):
         wrapper.step(np.zeros(2, np.int64))
     # Another key avoids the clash, and the env's own entry passes through untouched.
     wrapper = PomeVectorWrapper(
-        StubEnv(step_info={"pome": 1}), zero_value, num_steps=1, info_key="pome_adv"
+        ToyVectorEnv.stub(step_info={"pome": 1}), zero_value, num_steps=1, info_key="pome_adv"
     )
     wrapper.reset()
     info = wrapper.step(np.zeros(2, np.int64))[-1]
@@ -529,31 +397,31 @@ def test_spaces_the_default_model_cannot_handle(
     obs_space: spaces.Space, action_space: spaces.Space
 ) -> None:
     with pytest.raises(ValueError, match="dynamics_model"):
-        PomeVectorWrapper(StubEnv(obs_space, action_space), zero_value)
+        PomeVectorWrapper(ToyVectorEnv.stub(obs_space, action_space), zero_value)
 
 
 def test_step_before_reset() -> None:
-    wrapper = PomeVectorWrapper(StubEnv(), zero_value)
+    wrapper = PomeVectorWrapper(ToyVectorEnv.stub(), zero_value)
     with pytest.raises(RuntimeError, match="reset"):
         wrapper.step(np.zeros(2, np.int64))
 
 
 def test_same_step_done_without_final_obs_is_refused() -> None:
-    class NoFinal(StubEnv):
+    class NoFinal(ToyVectorEnv):
         def step(
             self, actions: np.ndarray
         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
             obs, r, _, trunc, info = super().step(actions)
             return obs, r, np.ones(2, bool), trunc, info
 
-    wrapper = PomeVectorWrapper(NoFinal(), zero_value)
+    wrapper = PomeVectorWrapper(NoFinal.stub(), zero_value)
     wrapper.reset()
     with pytest.raises(RuntimeError, match="final_obs"):
         wrapper.step(np.zeros(2, np.int64))
 
 
 def test_same_step_done_missing_from_the_final_obs_mask_is_refused() -> None:
-    class HalfMask(StubEnv):
+    class HalfMask(ToyVectorEnv):
         def step(
             self, actions: np.ndarray
         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -563,7 +431,7 @@ def test_same_step_done_missing_from_the_final_obs_mask_is_refused() -> None:
             info = {"final_obs": final, "_final_obs": np.array([True, False])}
             return obs, r, np.ones(2, bool), trunc, info
 
-    wrapper = PomeVectorWrapper(HalfMask(), zero_value)
+    wrapper = PomeVectorWrapper(HalfMask.stub(), zero_value)
     wrapper.reset()
     with pytest.raises(RuntimeError, match=r"envs \[1\] ended an episode"):
         wrapper.step(np.zeros(2, np.int64))

@@ -14,26 +14,35 @@ Depends on numpy, torch and gymnasium only.
 
 from __future__ import annotations
 
-from wrappers.dynamics_models import (
-    FrameDynamicsModel,
-    GridDynamicsModel,
-    VectorDynamicsModel,
-    build_dynamics_model,
-)
-from wrappers.model_trainer import DynamicsModelTrainer
-from wrappers.pome_core import TARGETS, PomeResult, Rollout, compute_pome
-from wrappers.pome_wrapper import FORCED_ACTION_KEY, PomeVectorWrapper
+import importlib
+from typing import Any
 
-__all__ = [
-    "FORCED_ACTION_KEY",
-    "TARGETS",
-    "DynamicsModelTrainer",
-    "FrameDynamicsModel",
-    "GridDynamicsModel",
-    "PomeResult",
-    "PomeVectorWrapper",
-    "Rollout",
-    "VectorDynamicsModel",
-    "build_dynamics_model",
-    "compute_pome",
-]
+from wrappers.choices import FRAME_PREDICTIONS, TARGETS
+
+# Names load on first use (PEP 562), so that ``wrappers.choices`` is importable without torch.
+_LAZY = {
+    "FORCED_ACTION_KEY": "wrappers.pome_wrapper",
+    "DynamicsModelTrainer": "wrappers.model_trainer",
+    "FrameDynamicsModel": "wrappers.dynamics_models",
+    "GridDynamicsModel": "wrappers.dynamics_models",
+    "PomeResult": "wrappers.pome_core",
+    "PomeVectorWrapper": "wrappers.pome_wrapper",
+    "Rollout": "wrappers.pome_core",
+    "VectorDynamicsModel": "wrappers.dynamics_models",
+    "build_dynamics_model": "wrappers.dynamics_models",
+    "compute_pome": "wrappers.pome_core",
+}
+
+__all__ = ["FRAME_PREDICTIONS", "TARGETS", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module 'wrappers' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_LAZY[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

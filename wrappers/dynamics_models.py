@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from gymnasium import spaces
 from torch import nn
 
+from wrappers.choices import FRAME_PREDICTIONS
 from wrappers.tensor_layout import convolution_input
 
 __all__ = [
@@ -73,6 +74,10 @@ def detached_features(h: torch.Tensor) -> torch.Tensor:
     return h.detach().flatten(1)
 
 
+_WORDS = {2: torch.int16, 4: torch.int32, 8: torch.int64}
+"""Integer dtypes by size in bytes, to move runs of small elements as one word each."""
+
+
 class SubPixelUpsample(nn.Module):
     """A transposed convolution ``(in → out, kernel m·s, stride s)`` as conv + pixel shuffle.
 
@@ -81,6 +86,12 @@ class SubPixelUpsample(nn.Module):
     ``m × m`` kernel and ``m − 1`` padding producing ``out·s²`` channels, one per sub-pixel
     offset ``r``, rearranged by ``pixel_shuffle(s)``. ``output_padding`` rows are added at
     the bottom/right, holding the bias as in ``ConvTranspose2d``.
+
+    Without ``output_padding`` the output is a permutation of the convolution's plus the
+    bias: :meth:`sub_pixel_logits` gives it unpermuted (channel ``c·s² + r_y·s + r_x`` at
+    ``(q_y, q_x)`` is output channel ``c`` at ``(s·q_y + r_y, s·q_x + r_x)``), and
+    :meth:`to_sub_pixels` lays a tensor of the output's shape out the same way, so that a
+    loss summed over pixels never needs the shuffle.
     """
 
     def __init__(
@@ -113,12 +124,158 @@ class SubPixelUpsample(nn.Module):
         nn.init.uniform_(self.conv.weight, -bound, bound)
         nn.init.uniform_(self.bias, -bound, bound)
 
+    @property
+    def is_permutation(self) -> bool:
+        """Whether the output is the sub-pixel output permuted (no ``output_padding``)."""
+        return tuple(self.output_padding) == (0, 0)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = F.pixel_shuffle(self.conv(x), self.stride)
+        if self.is_permutation:
+            return self.shuffle(self.sub_pixel_logits(x))
+        y = self.shuffle(self.conv(x))
         pad_h, pad_w = self.output_padding
-        if pad_h or pad_w:
-            y = F.pad(y, (0, pad_w, 0, pad_h))
+        y = F.pad(y, (0, pad_w, 0, pad_h))
         return y + self.bias[None, :, None, None]
+
+    def shuffle(self, y: torch.Tensor) -> torch.Tensor:
+        """``pixel_shuffle(y, s)``, contiguous.
+
+        For one output channel as a permuted view copied once (3.7 ms instead of 10.5 ms
+        for 256 channels-last ``(16, 21, 21)`` blocks on one core); ``F.pixel_shuffle``
+        otherwise, which is faster there.
+        """
+        if self.out_channels != 1:
+            return F.pixel_shuffle(y, self.stride)
+        batch, _, height, width = y.shape
+        s = self.stride
+        blocks = y.unflatten(1, (1, s, s)).permute(0, 1, 4, 2, 5, 3)
+        return blocks.reshape(batch, 1, height * s, width * s)
+
+    def sub_pixel_logits(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward(x)`` before the shuffle: ``(B, out·s², h, w)`` (no ``output_padding``).
+
+        Each output channel's bias is the bias of its ``s²`` sub-pixel channels, added by
+        the convolution itself rather than in a pass of its own.
+        """
+        bias = self.bias.repeat_interleave(self.stride * self.stride)
+        return self.conv._conv_forward(x, self.conv.weight, bias)
+
+    def to_sub_pixels(
+        self, y: torch.Tensor, memory_format: torch.memory_format = torch.contiguous_format
+    ) -> torch.Tensor:
+        """A ``(B, out, H, W)`` tensor in :meth:`sub_pixel_logits`'s layout, ``memory_format``.
+
+        ``pixel_unshuffle(y, s)``; channels-last in one strided copy.
+        """
+        if memory_format != torch.channels_last:
+            return F.pixel_unshuffle(y, self.stride).contiguous(memory_format=memory_format)
+        batch, channels, height, width = y.shape
+        s = self.stride
+        out = torch.empty(
+            (batch, channels * s * s, height // s, width // s),
+            dtype=y.dtype, device=y.device, memory_format=torch.channels_last,
+        )
+        # out's memory order is (b, q_y, q_x, c, r_y, r_x): y's with r_y and q_x swapped.
+        # The r_x runs of s elements move together; as one word each when they fit one
+        # (uint8 frames, s = 4: an int32), which makes the copy 15 times faster.
+        word = _WORDS.get(y.element_size() * s)
+        if (
+            word is not None
+            and width % s == 0
+            and y.stride(-1) == 1
+            and all(stride % s == 0 for stride in y.stride()[:-1])
+        ):  # (a channel slice of a stack qualifies)
+            src = y.view(word).unflatten(2, (height // s, s))
+            dest = out.permute(0, 2, 3, 1).reshape(-1).view(word)
+            dest.view(batch, height // s, width // s, channels, s).copy_(
+                src.permute(0, 2, 4, 1, 3)
+            )
+            return out
+        blocks = y.unflatten(2, (height // s, s)).unflatten(4, (width // s, s))
+        out.permute(0, 2, 3, 1).unflatten(3, (channels, s, s)).copy_(
+            blocks.permute(0, 2, 4, 1, 3, 5)
+        )
+        return out
+
+
+def _squared_error_of_logits(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per sample ``Σ (σ(z) − t)²`` over all dimensions but the first."""
+    return (torch.sigmoid(logits) - target).square().sum(dim=tuple(range(1, logits.dim())))
+
+
+def _conv_dtype(device: torch.device) -> torch.dtype:
+    """The dtype a convolution computes in here: the autocast dtype when autocast is on."""
+    if torch.is_autocast_enabled(device.type):
+        return torch.get_autocast_dtype(device.type)
+    return torch.float32
+
+
+def _reusable(
+    workspace: dict[str, torch.Tensor],
+    key: str,
+    shape: tuple[int, ...] | torch.Size,
+    dtype: torch.dtype,
+    device: torch.device,
+    memory_format: torch.memory_format = torch.contiguous_format,
+) -> torch.Tensor:
+    """``workspace[key]`` if it is a tensor of this kind, else a new one, kept there.
+
+    Tensors of tens of MB allocated anew are mapped in anew: 7,056 page faults for every
+    29 MB (a chunk of 256 Atari stacks as float32), which took as long as converting the
+    frames into them. Kept tensors are written over instead.
+    """
+    out = workspace.get(key)
+    if (
+        out is None
+        or out.shape != tuple(shape)
+        or out.dtype != dtype
+        or out.device != device
+        or not out.is_contiguous(memory_format=memory_format)
+    ):
+        out = torch.empty(shape, dtype=dtype, device=device, memory_format=memory_format)
+        workspace[key] = out
+    return out
+
+
+def _frames_for_conv(
+    frames: torch.Tensor,
+    memory_format: torch.memory_format,
+    out: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``convolution_input(frames, memory_format)``, written into ``out`` when it fits.
+
+    ``out``: a kept tensor of the right shape, dtype and layout. One copy into it took
+    69–76 ms for 1,024 uint8 Atari stacks (1 and 2 threads), against 130–150 ms for
+    ``convolution_input``, whose fresh 115 MB output is page-faulted in on every call.
+    (Copying one channel at a time, 16 stacks at a time, was faster on one idle core,
+    45 ms, but its 256 small parallel regions took 0.5–2 s on two loaded ones.)
+    """
+    dtype = _conv_dtype(frames.device)
+    if out is None or out.shape != frames.shape or out.dtype != dtype or (
+        out.device != frames.device or not out.is_contiguous(memory_format=memory_format)
+    ):
+        return convolution_input(frames, memory_format)
+    return out.copy_(frames)
+
+
+def _stacks_differ(frames: torch.Tensor, next_frames: torch.Tensor) -> torch.Tensor:
+    """Per sample: whether ``frames[:, 1:]`` and ``next_frames[:, :-1]`` differ, ``(B,)``.
+
+    On contiguous uint8 ``(B, C, H, W)`` stacks compared 8 bytes at a time.
+    """
+    batch, channels, height, width = frames.shape
+    plane = height * width
+    if (
+        frames.dtype == next_frames.dtype == torch.uint8
+        and frames.is_contiguous()
+        and next_frames.is_contiguous()
+        and plane % 8 == 0
+    ):
+        words = plane // 8
+        a = frames.reshape(batch, -1).view(torch.int64)[:, words:]
+        b = next_frames.reshape(batch, -1).view(torch.int64)[:, : (channels - 1) * words]
+        return (a != b).any(dim=1)
+    return (frames[:, 1:] != next_frames[:, :-1]).flatten(1).any(1)
 
 
 class FrameDynamicsModel(nn.Module):
@@ -163,6 +320,15 @@ class FrameDynamicsModel(nn.Module):
     amount at every output position: the sum of its kernel. We add that sum as an
     action-dependent bias instead of materialising ``A`` planes of ``H × W`` floats; this is
     the same function as the concatenation (a test checks it) at a fraction of the memory.
+
+    Besides ``forward``, two paths compute the same numbers with less memory traffic (tests
+    check both against ``forward``): :meth:`training_inputs` + :meth:`training_errors_from`
+    (what :class:`~wrappers.model_trainer.DynamicsModelTrainer` trains with: the frames
+    converted once per rollout, the skip's ``logit`` and the target computed once per
+    rollout, the loss summed in the frame head's sub-pixel layout, where no shuffle is
+    needed), and :meth:`predict_with_errors` (what :func:`~wrappers.compute_pome` evaluates
+    with: the predicted stack written once, in the layout the critic reads, and ``L_T`` of
+    the copied frames taken from the frames themselves).
     """
 
     def __init__(
@@ -177,7 +343,7 @@ class FrameDynamicsModel(nn.Module):
         layout: str = "CHW",
     ) -> None:
         super().__init__()
-        if predict not in ("newest", "all"):
+        if predict not in FRAME_PREDICTIONS:
             raise ValueError(f"predict must be 'newest' or 'all', got {predict!r}")
         if layout not in ("CHW", "HWC"):
             raise ValueError(f"layout must be 'CHW' or 'HWC', got {layout!r}")
@@ -210,6 +376,9 @@ class FrameDynamicsModel(nn.Module):
         )
         self.reward_head = nn.Linear(hidden_channels * hidden_h * hidden_w, 1)
         self.memory_format = torch.contiguous_format
+        self._scratch: dict[str, torch.Tensor] = {}
+        """:meth:`predict_with_errors`'s converted input and predicted stack, kept between
+        calls (not parameters, not in the state dict)."""
 
     def use_channels_last(self) -> FrameDynamicsModel:
         """Runs the convolutions in channels-last layout (the same function, laid out for speed)."""
@@ -231,22 +400,75 @@ class FrameDynamicsModel(nn.Module):
         scaling is folded into the kernel (``conv(x/255, W) = conv(x, W/255)``), which saves a
         pass over the frames.
         """
+        return self._hidden(_frames_for_conv(frames, self.memory_format), actions)
+
+    def _hidden(self, x: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """:meth:`hidden_features` of frames already converted for the convolution."""
         channels = self.frame_shape[0]
         weight = self.hidden.weight
-        x = convolution_input(frames, self.memory_format)
         h = F.conv2d(x, weight[:, :channels] / 255.0, self.hidden.bias, self.hidden.stride)
         action_bias = weight[:, channels:].sum(dim=(2, 3))  # (hidden, A)
-        # In the convolution's dtype, so that the layers after it need no cast of ``h``.
-        h = h + action_bias.t()[actions.long()][:, :, None, None].to(h.dtype)
-        return F.relu(h)
+        # In the convolution's dtype, so that the layers after it need no cast of ``h``. In
+        # place: the convolution's backward needs its input and weight, not its output.
+        h = h.add_(action_bias.t()[actions.long()][:, :, None, None].to(h.dtype))
+        return F.relu(h, inplace=True)
+
+    def _reward(self, h: torch.Tensor) -> torch.Tensor:
+        """``r̂`` from the detached hidden features, ``(B,)``.
+
+        A channels-last ``h`` is read in its own memory order with the head's weight
+        permuted to match (the same dot product), instead of copied to ``(C, H, W)`` order.
+        """
+        features = h.detach()
+        if features.is_contiguous() or not features.is_contiguous(
+            memory_format=torch.channels_last
+        ):
+            return self.reward_head(features.flatten(1)).squeeze(-1)
+        batch, channels, height, width = features.shape
+        weight = self.reward_head.weight.reshape(1, channels, height, width)
+        weight = weight.permute(0, 2, 3, 1).reshape(1, -1)
+        flat = features.permute(0, 2, 3, 1).reshape(batch, -1)  # a view
+        return F.linear(flat, weight, self.reward_head.bias).squeeze(-1)
+
+    def _follows(self, frames: torch.Tensor) -> torch.Tensor:
+        """The frames the predicted ones follow: the newest, or ``s_t`` shifted by one."""
+        if self.predict == "newest":
+            return frames[:, -1:]
+        return torch.cat([frames[:, 1:], frames[:, -1:]], 1)
+
+    def _input_and_stack(
+        self, frames: torch.Tensor, layout: torch.memory_format
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Buffers for :meth:`predict_with_errors`: the converted input and the predicted stack.
+
+        The stack ``s_{t+1} = [f_1 … f_{C−1}, f̂_C]`` holds ``C − 1`` of the input's frames
+        ``[f_0 … f_{C−1}]``, one channel further on: in one buffer, the stack is the input
+        viewed one channel stride later (one float in channels-last memory, one plane in
+        ``(C, H, W)``), so its known frames are in place once the input is converted and
+        only the new frame is written, over the input's ``f_0`` of the next pixel or
+        sample, after the hidden convolution has read it. Shared when the input is float32
+        (no autocast) in the stack's layout; otherwise two buffers. Both are the model's
+        (:attr:`_scratch`), reused by the next call.
+        """
+        scratch = self._scratch
+        shape, device = frames.shape, frames.device
+        dtype = _conv_dtype(device)
+        if dtype != torch.float32 or layout != self.memory_format:
+            x = _reusable(scratch, "input", shape, dtype, device, self.memory_format)
+            stack = _reusable(scratch, "stack", shape, torch.float32, device, layout)
+            return x, stack
+        batch, channels, height, width = shape
+        if layout == torch.channels_last:
+            strides = (channels * height * width, 1, width * channels, channels)
+        else:
+            strides = (channels * height * width, height * width, width, 1)
+        shift = strides[1] if self.predict == "newest" else 0
+        flat = _reusable(scratch, "shared", (batch * strides[0] + shift,), dtype, device)
+        return flat.as_strided(shape, strides, 0), flat.as_strided(shape, strides, shift)
 
     def _predicted_frames(self, obs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """The frames the model predicts (``K`` of them), in ``[0, 1]``; ``(B, C, H, W)``."""
-        if self.predict == "newest":
-            follows = obs[:, -1:]
-        else:
-            follows = torch.cat([obs[:, 1:], obs[:, -1:]], 1)
-        logits = self.frame_head(h) + torch.logit(follows / 255.0, eps=1e-3)
+        logits = self.frame_head(h) + torch.logit(self._follows(obs) / 255.0, eps=1e-3)
         return torch.sigmoid(logits)
 
     def forward(
@@ -258,9 +480,10 @@ class FrameDynamicsModel(nn.Module):
         frames = self._predicted_frames(obs, h) * 255.0
         if self.predict == "newest":
             frames = torch.cat([obs[:, 1:], frames], dim=1)
-        reward = self.reward_head(detached_features(h)).squeeze(-1)
+        reward = self._reward(h)
         return self.from_frames(frames), reward
 
+    # -------------------------------------------------------------------- training
     def training_errors(
         self, obs: torch.Tensor, actions: torch.Tensor, next_obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -270,17 +493,115 @@ class FrameDynamicsModel(nn.Module):
         ``predict="newest"`` the copied frames' share has no gradient (and is zero wherever
         the observations are frame stacks), so it is left out: the squared error summed over
         the new frame's pixels. This skips building, scaling and comparing the copied frames.
+        (The same as :meth:`training_errors_from` of :meth:`training_inputs`.)
         """
-        obs, next_obs = self.to_frames(obs), self.to_frames(next_obs)
-        h = self.hidden_features(obs, actions)
-        predicted = self._predicted_frames(obs, h)
-        reward = self.reward_head(detached_features(h)).squeeze(-1)
-        if self.predict == "newest":
-            target = next_obs[:, -1:].float() / 255.0
+        return self.training_errors_from(*self.training_inputs(obs, actions, next_obs))
+
+    def training_inputs(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        *,
+        workspace: dict[str, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, ...]:
+        """What :meth:`training_errors_from` takes, per sample, for a whole rollout at once.
+
+        ``(frames, actions, skip, target)``: the frames converted to the convolution's dtype
+        and layout (one pass over the rollout instead of one per minibatch and epoch), the
+        actions, ``logit`` of the frames the predicted ones follow and the target frames in
+        ``[0, 1]`` (the frame head's sub-pixel layout when it has no ``output_padding``).
+        Nothing here depends on the parameters. Call it without gradient, under the autocast
+        the training runs under. ``workspace``: a dict the caller keeps between rollouts;
+        the converted frames are written into a tensor kept there (valid until the next
+        call with that dict) instead of a new one, which saves the page faults of a fresh
+        rollout-sized allocation.
+        """
+        frames, next_frames = self.to_frames(obs), self.to_frames(next_obs)
+        ws: dict[str, torch.Tensor] = {} if workspace is None else workspace
+        x = _reusable(ws, "frames", frames.shape, _conv_dtype(frames.device), frames.device,
+                      self.memory_format)
+        x = _frames_for_conv(frames, self.memory_format, x)
+        follows = self._follows(frames)
+        newest = next_frames[:, -1:] if self.predict == "newest" else next_frames
+        head = self.frame_head
+        if head.is_permutation:
+            # Permuted first (the frames as stored, 4 times fewer bytes), then scaled: the
+            # same numbers as permuting logit(f / 255) and f / 255.
+            follows = head.to_sub_pixels(follows, self.memory_format)
+            newest = head.to_sub_pixels(newest, self.memory_format)
+            kind = (torch.float32, frames.device, self.memory_format)
+            skip = torch.div(follows, 255.0, out=_reusable(ws, "skip", follows.shape, *kind))
+            skip = torch.logit(skip, eps=1e-3, out=skip)
+            target = torch.div(newest, 255.0, out=_reusable(ws, "target", newest.shape, *kind))
         else:
-            target = next_obs.float() / 255.0
-        errors = (predicted.float() - target).pow(2).flatten(1).sum(1)
-        return errors, reward
+            skip = torch.logit(follows.float() / 255.0, eps=1e-3)
+            target = newest.float() / 255.0
+        return x, actions, skip, target
+
+    def training_errors_from(
+        self, frames: torch.Tensor, actions: torch.Tensor, skip: torch.Tensor,
+        target: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample ``L_T`` and ``r̂`` of rows of :meth:`training_inputs` (see
+        :meth:`training_errors`): the squared error summed over the predicted frames'
+        pixels, in ``[0, 1]`` units."""
+        h = self._hidden(frames, actions)
+        if self.frame_head.is_permutation:
+            # Σ over pixels is the same sum in the sub-pixel order: no shuffle, forward or back.
+            logits = self.frame_head.sub_pixel_logits(h).add_(skip)
+            errors = _squared_error_of_logits(logits, target)
+        else:
+            predicted = torch.sigmoid(self.frame_head(h) + skip)
+            errors = (predicted.float() - target).pow(2).flatten(1).sum(1)
+        return errors, self._reward(h)
+
+    # ------------------------------------------------------------------ evaluation
+    def predict_with_errors(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        true_next: torch.Tensor,
+        obs_scale: float = 255.0,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(T̂(s, a), r̂(s, a), L_T)`` for :func:`~wrappers.compute_pome`, without gradient.
+
+        The same numbers as ``forward`` followed by
+        :func:`~wrappers.pome_core.transition_errors` against ``true_next`` (a test checks
+        it), computed with fewer passes: ``obs`` may stay uint8 (it is converted once, for
+        the hidden convolution); the predicted stack is float32, written once, in the
+        layout the critic's convolution reads (channels-last after :meth:`use_channels_last`;
+        for ``"HWC"`` a contiguous ``(B, H, W, C)``); the copied frames' share of ``L_T`` is
+        ``‖s_t[1:] − s_{t+1}[:−1]‖²``, zero without a float pass where they are equal (frame
+        stacks), computed only for the samples where they differ. The stack returned is a
+        buffer of the model's, written over by the next call: use it before then.
+        """
+        frames, nxt = self.to_frames(obs), self.to_frames(true_next)
+        channels = frames.shape[1]
+        layout = torch.channels_last if self.layout == "HWC" else self.memory_format
+        x, stack = self._input_and_stack(frames, layout)
+        h = self._hidden(_frames_for_conv(frames, self.memory_format, x), actions)
+        # The predicted frames as forward computes them, in [0, 255]. For "newest" the
+        # stack's first C − 1 frames are already in place (see _input_and_stack); the new
+        # frame is written over what was the converted input, which the hidden
+        # convolution is done with.
+        first = 0 if self.predict == "all" else channels - 1
+        new = stack[:, first:]
+        torch.mul(self._predicted_frames(frames, h).float(), 255.0, out=new)
+        if stack.data_ptr() != x.data_ptr() + x.element_size() * x.stride(1) and first:
+            stack[:, :first].copy_(frames[:, 1:])  # not shared: copy the known frames over
+        errors = (new - nxt[:, first:]).square().sum(dim=(1, 2, 3))
+        if self.predict == "newest":
+            differs = _stacks_differ(frames, nxt)
+            if bool(differs.any()):
+                rows = differs.nonzero().squeeze(1)
+                known, next_known = frames[rows, 1:].float(), nxt[rows, :-1].float()
+                copied = (known - next_known).square().flatten(1).sum(1)
+                errors = errors.index_add(0, rows, copied)
+        errors = errors / (obs_scale * obs_scale)
+        reward = self._reward(h).float()
+        pred = stack if self.layout == "CHW" else stack.permute(0, 2, 3, 1)
+        return pred, reward, errors
 
 
 class GridDynamicsModel(nn.Module):

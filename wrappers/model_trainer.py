@@ -35,7 +35,12 @@ class DynamicsModelTrainer:
     units (:func:`wrappers.pome_core.transition_errors`) and ``L_r`` the squared error of
     ``r̂``; both are minibatch means. A model that defines ``training_errors(obs_float,
     actions, next_obs) -> (per-sample L_T, reward_pred)`` is trained with it instead of
-    ``forward`` (the default frame model does, to skip its copied frames).
+    ``forward`` (the default frame model does, to skip its copied frames). A model that also
+    defines ``training_inputs(obs, actions, next_obs, *, workspace) -> tuple of per-sample
+    tensors`` and ``training_errors_from(*rows) -> (per-sample L_T, reward_pred)`` (the
+    default frame model does) has its inputs prepared once per rollout, without gradient;
+    each minibatch is then those tensors' rows, gathered into buffers kept between
+    minibatches, and the model's ``training_errors_from`` of them.
 
     Training runs with gradients on and outside inference mode whatever the caller's loop
     runs in (many PPO loops step their envs inside ``torch.no_grad()`` or
@@ -96,6 +101,10 @@ class DynamicsModelTrainer:
         if any(p.requires_grad for p in model.parameters()):
             self.optimizer = torch.optim.Adam(model.parameters(), lr=lr, eps=1e-5)
         self._lr = float(lr)
+        self._workspace: dict[str, torch.Tensor] = {}
+        """The model's per-rollout inputs (see ``training_inputs``), kept between fits."""
+        self._buffers: dict[int, torch.Tensor] = {}
+        """One minibatch of each of those inputs, gathered, kept between minibatches."""
 
     @property
     def lr(self) -> float:
@@ -152,14 +161,26 @@ class DynamicsModelTrainer:
         indices = valid.nonzero().squeeze(1)
         count = indices.numel()
         minibatch = max(1, math.ceil(count / self.minibatches))
-        # A model may compute its training errors more cheaply than predict-then-compare.
+        # A model may compute its training errors more cheaply than predict-then-compare,
+        # and may prepare its per-sample inputs once per rollout (the frame model does).
         training_errors = getattr(model, "training_errors", None)
+        training_inputs = getattr(model, "training_inputs", None)
+        errors_from = getattr(model, "training_errors_from", None)
+        prepared: tuple[torch.Tensor, ...] | None = None
+        if training_inputs is not None and errors_from is not None:
+            with torch.no_grad(), _autocast(obs.device, self.autocast_dtype):
+                prepared = tuple(
+                    training_inputs(obs, actions, next_obs, workspace=self._workspace)
+                )
         losses = []
         for _ in range(self.epochs):
             order = indices[torch.randperm(count, generator=self.generator).to(indices.device)]
             for mb in order.split(minibatch):
                 with _autocast(obs.device, self.autocast_dtype):
-                    if training_errors is not None:
+                    if prepared is not None:
+                        rows = [self._gather(i, t, mb) for i, t in enumerate(prepared)]
+                        errors, pred_reward = errors_from(*rows)
+                    elif training_errors is not None:
                         errors, pred_reward = training_errors(
                             obs[mb].float(), actions[mb], next_obs[mb]
                         )
@@ -176,6 +197,36 @@ class DynamicsModelTrainer:
                 optimizer.step()
                 losses.append(loss.detach())
         return float(torch.stack(losses).mean())
+
+    def _gather(self, slot: int, source: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """``source[index]`` written into a buffer kept for ``slot`` (same strides as source).
+
+        A channels-last ``(N, C, H, W)`` source is gathered as its contiguous ``(N, H, W, C)``
+        view, so each row is one block copy and the result is channels-last again. The
+        buffer is reused by the next minibatch: a row gather is valid until then (autograd
+        is done with it after ``backward``).
+        """
+        channels_last = (
+            source.dim() == 4
+            and not source.is_contiguous()
+            and source.is_contiguous(memory_format=torch.channels_last)
+        )
+        view = source.permute(0, 2, 3, 1) if channels_last else source
+        if not view.is_contiguous():
+            return source[index]
+        n = index.numel()
+        buffer = self._buffers.get(slot)
+        if (
+            buffer is None
+            or buffer.shape[0] < n
+            or buffer.shape[1:] != view.shape[1:]
+            or buffer.dtype != view.dtype
+            or buffer.device != view.device
+        ):
+            buffer = torch.empty((n, *view.shape[1:]), dtype=view.dtype, device=view.device)
+            self._buffers[slot] = buffer
+        out = torch.index_select(view, 0, index, out=buffer[:n])
+        return out.permute(0, 3, 1, 2) if channels_last else out
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:

@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from wrappers import pome_math
+from wrappers.choices import TARGETS
 
 __all__ = [
     "TARGETS",
@@ -38,13 +39,18 @@ __all__ = [
     "transition_errors",
 ]
 
-TARGETS = ("pome", "model_free", "model_based")
 """The advantage targets: POME, plain GAE, model-based PPO."""
 
 ValueFn = Callable[[torch.Tensor], torch.Tensor]
 """``V``: float observations ``(B, *obs_shape)`` in their own units → ``(B,)`` or ``(B, 1)``."""
 
 AUTOCAST_DTYPES = (None, torch.bfloat16, torch.float16)
+
+MODEL_CHUNK = 256
+"""Largest chunk of a rollout a model with ``predict_with_errors`` evaluates at once (and the
+critic values): 256 Atari stacks are 29 MB as float32, under the size (32 MB) above which
+glibc's ``malloc`` maps fresh, zero-filled pages for every allocation, so the chunk's
+tensors reuse memory instead of page-faulting it in anew (see docs/results/profile/)."""
 
 
 # ------------------------------------------------------------------------ argument checks
@@ -252,7 +258,9 @@ def transition_errors(
     pred_next = pred_next.float()
     if true_next.dtype == torch.bool:
         true_next = true_next.to(pred_next.dtype)
-    squared = (pred_next - true_next).square().flatten(1).sum(dim=1)
+    # Summed over the trailing dimensions as they lie in memory: a channels-last prediction
+    # is not copied to be flattened.
+    squared = (pred_next - true_next).square().sum(dim=tuple(range(1, pred_next.dim())))
     return squared / (obs_scale * obs_scale)
 
 
@@ -290,22 +298,33 @@ def _model_evaluation(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per sample: ``V(T̂(s, a))``, ``r̂(s, a)`` and ``L_T`` against the true next state.
 
-    In chunks of ``batch_size``, without gradients; a chunk's predicted states are valued and
+    In chunks of at most ``batch_size`` (and of :data:`MODEL_CHUNK` for a model with
+    ``predict_with_errors``), without gradients; a chunk's predicted states are valued and
     compared while they are at hand, and never gathered for the whole rollout.
+
+    A model that defines ``predict_with_errors(obs, actions, true_next, obs_scale) ->
+    (next_obs_pred, reward_pred, L_T)`` (the default frame model does) gets the chunk's
+    observations as they are stored (uint8 frames stay uint8) and returns the same three
+    things as ``forward`` and :func:`transition_errors`, more cheaply.
     """
     device = obs.device
+    evaluate = getattr(dynamics_model, "predict_with_errors", None)
+    chunk = min(batch_size, MODEL_CHUNK) if evaluate is not None else batch_size
     values, rewards, errors = [], [], []
     with torch.no_grad():
         for o, a, nxt in zip(
-            obs.split(batch_size), actions.split(batch_size), true_next.split(batch_size),
-            strict=True,
+            obs.split(chunk), actions.split(chunk), true_next.split(chunk), strict=True
         ):
             with _autocast(device, autocast_dtype):
-                pred, reward = dynamics_model(o.float(), a)
+                if evaluate is not None:
+                    pred, reward, err = evaluate(o, a, nxt, obs_scale)
+                else:
+                    pred, reward = dynamics_model(o.float(), a)
+                    err = None
             pred = pred.float()
             values.append(batched_values(value_fn, pred, batch_size, device))
             rewards.append(reward.float().reshape(-1))
-            errors.append(transition_errors(pred, nxt, obs_scale))
+            errors.append(transition_errors(pred, nxt, obs_scale) if err is None else err.float())
     return torch.cat(values), torch.cat(rewards), torch.cat(errors)
 
 

@@ -135,9 +135,9 @@ def eval_command(
     from rich.table import Table
 
     from pome_cli.learning.evaluate import evaluate_checkpoint, write_video
-    from pome_cli.learning.learner import resolve_device
     from pome_cli.runs.checkpoint import atomic_write_text
     from pome_cli.runs.formatting import number
+    from pome_cli.runs.runtime import resolve_device
 
     if video is not None and video.suffix.lower() not in (".mp4", ".gif"):
         raise UserError(f"--video must end in .mp4 or .gif, got {video.name}")
@@ -179,10 +179,11 @@ def presets_list(ctx: typer.Context) -> None:
 @presets_app.command("show")
 def presets_show(
     name: str = typer.Argument(..., help="Preset name, or a config file ending in .yaml."),
+    docs: bool = typer.Option(False, "--docs", help="Each key's doc as a comment."),
 ) -> None:
     """Print a preset (or config file) resolved over the schema."""
     cfg = config_mod.resolve(name)
-    typer.echo(config_mod.to_yaml(cfg), nl=False)
+    typer.echo(config_mod.to_yaml(cfg, docs=docs), nl=False)
     typer.echo(
         f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
         f"num_iterations={cfg.num_iterations}"

@@ -1,4 +1,9 @@
-"""``pome run``: start or resume a run, with progress, logging and clean interruption."""
+"""``pome run``: start or resume a run, with progress, logging and clean interruption.
+
+The run's process-wide settings are made here, through :mod:`pome_cli.runs.runtime`, for the
+duration of the command: torch's thread count (``torch_threads``) before the trainer is built,
+the SIGINT/SIGTERM handlers while it trains.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pome_cli.learning.learner import StopFlag, Trainer, resolve_device
+from pome_cli.learning.learner import Trainer
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint, remove_stale_temporaries
 from pome_cli.runs.config import Config
@@ -21,6 +26,7 @@ from pome_cli.runs.run_dir import (
     require_run_dir,
 )
 from pome_cli.runs.run_logger import RunLogger
+from pome_cli.runs.runtime import StopFlag, resolve_device, torch_threads
 
 
 def start_run(
@@ -33,8 +39,12 @@ def start_run(
 ) -> int:
     """Resolves the config, then trains in a new run directory (or only builds, dry run)."""
     cfg = config_mod.resolve(preset, overrides, options)
-    device = resolve_device(cfg.device)
-    trainer = Trainer(cfg, device=device)
+    with torch_threads(cfg.torch_threads):
+        return _start(cfg, preset, run_dir=run_dir, dry_run=dry_run)
+
+
+def _start(cfg: Config, preset: str, *, run_dir: Path | None, dry_run: bool) -> int:
+    trainer = Trainer(cfg, device=resolve_device(cfg.device))
     if dry_run:
         try:
             print(config_mod.to_yaml(cfg), end="")
@@ -75,6 +85,11 @@ def resume_run(run_dir: Path, *, device: str | None = None, track: bool = False)
         cfg.device = device
     if track:
         cfg.track = True
+    with torch_threads(cfg.torch_threads):
+        return _resume(cfg, path, latest, state)
+
+
+def _resume(cfg: Config, path: Path, latest: Path, state: dict[str, Any] | None) -> int:
     trainer = Trainer(cfg, device=resolve_device(cfg.device))
     if state is None:
         print(f"no checkpoint in {path} yet: starting it from the beginning", file=sys.stderr)

@@ -6,6 +6,9 @@ from pathlib import Path
 
 import typer
 
+# The default only: importing options loads neither Ray nor the rest of the sweep.
+from pome_cli.experiments.sweep.options import DEFAULT_MAX_RETRIES
+
 
 def register(app: typer.Typer) -> None:
     """Adds ``sweep`` and ``report`` to ``app``."""
@@ -44,13 +47,20 @@ def sweep(
     sps: float | None = typer.Option(
         None, "--sps", help="Per-run SPS for the dry run's estimate (default: measured)."
     ),
+    max_retries: int = typer.Option(
+        DEFAULT_MAX_RETRIES, "--max-retries",
+        help="Retries of a run whose process dies (signal, OOM, lost Ray node), each "
+        "resuming from its latest.pt; 0: none.",
+    ),
 ) -> None:
     """Run presets × envs × seeds as Ray tasks; rerun the same command to resume."""
-    from pome_cli.experiments.sweep import SweepOptions, parse_seeds, run_sweep, split_list
+    from pome_cli.experiments.sweep.driver import run_sweep
+    from pome_cli.experiments.sweep.options import SweepOptions
+    from pome_cli.experiments.sweep.plan import parse_seeds, split_list
 
     opts = SweepOptions(
         out=out, address=address, cpus_per_run=cpus_per_run, gpus_per_run=gpus_per_run,
-        max_concurrent=max_concurrent, sps=sps,
+        max_concurrent=max_concurrent, sps=sps, max_retries=max_retries,
     )
     code = run_sweep(
         split_list(presets, "--presets"),

@@ -16,7 +16,6 @@
 from __future__ import annotations
 
 import csv
-import os
 import re
 from dataclasses import dataclass
 from functools import cache
@@ -28,6 +27,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from pome_cli.envs.env_wrappers import AtariLearningSignals, EpisodeStatistics
 from pome_cli.runs.config import EnvConfig
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.runtime import cpu_cores
 from pome_cli.runs.suggest import did_you_mean
 
 __all__ = [
@@ -154,6 +154,15 @@ ATARI_SCREEN = (210, 160)
 """The emulator's screen, height × width."""
 
 
+def atari_threads(env_cfg: EnvConfig) -> int:
+    """The emulator threads of an Atari vector env: ``env.num_threads``, or with 0 one per
+    CPU core this process may use (:func:`~pome_cli.runs.runtime.cpu_cores`), at most one
+    per env (a thread steps whole envs: more threads than envs would idle)."""
+    if env_cfg.num_threads > 0:
+        return env_cfg.num_threads
+    return min(cpu_cores(), env_cfg.num_envs)
+
+
 def make_envs(
     env_cfg: EnvConfig, *, render_mode: str | None = None, atari_screen: bool = False
 ) -> tuple[VectorEnv, EnvSpec]:
@@ -168,7 +177,7 @@ def make_envs(
     if spec.family == "atari":
         from ale_py.vector_env import AtariVectorEnv
 
-        threads = env_cfg.num_threads or min(os.cpu_count() or 1, env_cfg.num_envs)
+        threads = atari_threads(env_cfg)
         height, width = ATARI_SCREEN if atari_screen else (84, 84)
         base = AtariVectorEnv(
             spec.name,

@@ -14,6 +14,9 @@
 * Writes ``report.md``, ``report.csv`` and, with matplotlib, ``plots/curves_<env>.png``
   (mean ± s.e. over seeds of the last-100-games score against agent steps) and
   ``plots/relative_improvement.png``.
+
+Runs are found and read through :mod:`pome_cli.runs` (their layout and state); of the sweep,
+only its record (the plan's order, each run's state and error) and its lock (is it live?).
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ import numpy as np
 
 from pome_cli.runs.errors import UserError
 from pome_cli.runs.formatting import exact, number, percent
+from pome_cli.runs.layout import RunLayout, sweep_run_key, sweep_runs
+from pome_cli.runs.run_state import run_progress
 
 LAST_GAMES = 100
 """Finished games per seed in its final score (the paper's "last 100 episodes")."""
@@ -109,7 +114,7 @@ class RunData:
 
     @property
     def key(self) -> str:
-        return f"{self.preset}/{self.env}/seed{self.seed}"
+        return sweep_run_key(self.preset, self.env, self.seed)
 
     @property
     def final_games(self) -> int:
@@ -124,7 +129,8 @@ class RunData:
 
 
 def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``(global_step, score)`` arrays of an ``episodes.csv`` (malformed rows skipped)."""
+    """``(global_step, score)`` of each finished game in ``path`` (a :attr:`RunLayout.episodes`
+    file), as arrays; malformed rows are skipped."""
     steps: list[int] = []
     scores: list[float] = []
     if not path.exists():
@@ -142,9 +148,9 @@ def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
               error: str | None = None) -> RunData:
-    from pome_cli.experiments.sweep import run_progress
     from pome_cli.runs.run_dir import load_run_config
 
+    layout = RunLayout(path)
     run = RunData(preset, env, seed, path, "incomplete")
     run.steps = run_progress(path)[0]
     try:
@@ -153,8 +159,8 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
         run.target = cfg.pome.target
     except UserError as exc:
         run.note = str(exc)
-    run.episode_steps, run.scores = read_episodes(path / "episodes.csv")
-    if (path / "checkpoints" / "final.pt").exists():
+    run.episode_steps, run.scores = read_episodes(layout.episodes)
+    if layout.is_finished():
         run.status = "finished"
     elif state == "running":
         run.status = "running"
@@ -166,22 +172,18 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
 
 def find_runs(sweep_dir: Path) -> tuple[list[RunData], list[str]]:
     """Every run of a sweep directory, and the preset order (the plan's when known)."""
-    from pome_cli.experiments.sweep import SweepRecord, is_locked
+    from pome_cli.experiments.sweep.lock import is_locked
+    from pome_cli.experiments.sweep.state import read_sweep_file
 
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise UserError(f"{sweep_dir} is not a directory")
-    record = SweepRecord.read(sweep_dir)
+    record = read_sweep_file(sweep_dir)
     entries: dict[str, dict[str, Any]] = record["runs"] if record else {}
     live = is_locked(sweep_dir)
     runs: dict[str, RunData] = {}
-    for config in sorted(sweep_dir.glob("*/*/seed*/config.yaml")):
-        path = config.parent
-        match = re.fullmatch(r"seed(-?\d+)", path.name)
-        if match is None:
-            continue
-        preset, env, seed = path.parent.parent.name, path.parent.name, int(match.group(1))
-        key = f"{preset}/{env}/seed{seed}"
+    for preset, env, seed, path in sweep_runs(sweep_dir):
+        key = sweep_run_key(preset, env, seed)
         entry = entries.get(key, {})
         state = entry.get("state")
         if state == "running" and not live:
@@ -473,25 +475,25 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", name)
 
 
-def _import_pyplot() -> Any:
+def _figure_class() -> Any:
+    """matplotlib's ``Figure`` (drawn without pyplot, so no backend is chosen for the
+    process), or ``None`` without matplotlib."""
     try:
-        import matplotlib
+        from matplotlib.figure import Figure
     except ImportError:
         return None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure
 
 
-def plot_curves(plt: Any, cells: list[Cell], env: str, path: Path) -> bool:
+def plot_curves(figure: Any, cells: list[Cell], env: str, path: Path) -> bool:
     """Learning curves of one env: one line per preset, mean ± s.e. over finished seeds."""
     mine = [c for c in cells if c.env == env and c.finished]
     if not mine:
         return False
     top = max(r.steps for c in mine for r in c.finished)
     grid = np.linspace(0, top, CURVE_POINTS + 1)[1:]
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig = figure(figsize=(7, 4.2))
+    ax = fig.subplots()
     for cell in mine:
         mean, se = curve_stats(cell.finished, grid)
         line = ax.plot(grid, mean, label=f"{cell.preset} ({len(cell.finished)} seeds)")[0]
@@ -504,11 +506,10 @@ def plot_curves(plt: Any, cells: list[Cell], env: str, path: Path) -> bool:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return True
 
 
-def plot_improvement(plt: Any, cells: list[Cell], path: Path) -> bool:
+def plot_improvement(figure: Any, cells: list[Cell], path: Path) -> bool:
     """Relative improvement of each non-baseline preset over its baseline, per env, sorted."""
     by_key = {(c.env, c.preset): c for c in cells}
     groups: dict[str, list[tuple[str, float, float]]] = {}
@@ -520,8 +521,8 @@ def plot_improvement(plt: Any, cells: list[Cell], path: Path) -> bool:
     if not groups:
         return False
     heights = [max(1.6, 0.22 * len(g) + 0.9) for g in groups.values()]
-    fig, axes = plt.subplots(len(groups), 1, figsize=(7, sum(heights)), squeeze=False,
-                             gridspec_kw={"height_ratios": heights})
+    fig = figure(figsize=(7, sum(heights)))
+    axes = fig.subplots(len(groups), 1, squeeze=False, gridspec_kw={"height_ratios": heights})
     for ax, (title, rows) in zip(axes[:, 0], groups.items(), strict=True):
         rows.sort(key=lambda row: row[1])
         y = np.arange(len(rows))
@@ -544,14 +545,13 @@ def plot_improvement(plt: Any, cells: list[Cell], path: Path) -> bool:
         ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return True
 
 
 def write_plots(cells: list[Cell], out: Path) -> list[Path]:
     """The PNGs of the report; none (with a warning) without matplotlib."""
-    plt = _import_pyplot()
-    if plt is None:
+    figure = _figure_class()
+    if figure is None:
         print('warning: matplotlib is not installed, so no plots were written: '
               'pip install "pome-rl[sweep]"', file=sys.stderr)
         return []
@@ -560,10 +560,10 @@ def write_plots(cells: list[Cell], out: Path) -> list[Path]:
     files = []
     for env in dict.fromkeys(c.env for c in cells):
         path = plots / f"curves_{_safe(env)}.png"
-        if plot_curves(plt, cells, env, path):
+        if plot_curves(figure, cells, env, path):
             files.append(path)
     path = plots / "relative_improvement.png"
-    if plot_improvement(plt, cells, path):
+    if plot_improvement(figure, cells, path):
         files.append(path)
     return files
 

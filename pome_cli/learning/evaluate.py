@@ -13,9 +13,11 @@ import torch
 
 from pome_cli.envs.factory import make_envs
 from pome_cli.learning.agents import build_agent
+from pome_cli.learning.sampling import sample_actions
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.seeds import SeedPlan
 
 __all__ = ["EvalResult", "evaluate_checkpoint", "grid_to_rgb"]
 
@@ -118,7 +120,7 @@ def evaluate_checkpoint(
                 f"checkpoint {checkpoint} does not fit its env's network: {first}"
             ) from None
         agent.to(device).eval()
-        seed = cfg.seed + 10_000 if seed is None else seed
+        seed = SeedPlan(cfg.seed).eval_seed if seed is None else seed
         generator = torch.Generator(device=device)
         generator.manual_seed(seed)
         quota = np.full(num_envs, episodes // num_envs)
@@ -142,8 +144,6 @@ def evaluate_checkpoint(
                 if deterministic:
                     actions = logits.argmax(-1)
                 else:
-                    from pome_cli.learning.learner import sample_actions
-
                     actions, _ = sample_actions(logits, generator)
             actions_np = actions.cpu().numpy()
             obs, _, _, _, info = envs.step(actions_np)

@@ -8,18 +8,29 @@ actor-critic on the PPO objective of the paper (eq. pome-obj)::
     L = −L^clip(θ) + β·KL[π_old || π_θ] − c_ent·H[π_θ] + c_v·L_v(φ)
 
 with advantages normalised per minibatch (:func:`pome_cli.learning.ppo_loss.ppo_loss`), global
-gradient clipping, and the learning rate (and, with ``ppo.clip_schedule: linear``, the clip
-range) annealed linearly to 0. The dynamics model's own loss ``c_T·L_T + L_r`` is trained by
-the wrapper on the same rollout, at the same (annealed) learning rate unless
-``pome.model_lr`` sets one.
+gradient clipping, Adam (its fused kernel: one pass over all parameters per step), and the
+learning rate (and, with ``ppo.clip_schedule: linear``, the clip range) annealed linearly to 0.
+The dynamics model's own loss ``c_T·L_T + L_r`` is trained by the wrapper on the same rollout,
+at the same (annealed) learning rate unless ``pome.model_lr`` sets one.
+
+Building a :class:`Trainer` changes no process-wide setting: the entry points set threads and
+signal handlers through :mod:`pome_cli.runs.runtime`; every seed comes from
+:class:`pome_cli.runs.seeds.SeedPlan`.
+
+Host synchronisation: an env step waits for the device once, for the download of its actions
+(and values, in the same wait: :class:`~pome_cli.learning.transfer.StepTransfer`); the update
+waits once per epoch when ``ppo.target_kl`` is set (its early stop reads the KL) and once at
+its end, for all its statistics together.
+
+``compile`` (``default`` or ``reduce-overhead``) runs the rollout's policy forward and the
+update's forward and loss through ``torch.compile``; the optimizer step and the backward's
+gradient clipping stay eager. The clip range reaches the compiled loss as a tensor, so its
+annealing does not recompile it.
 """
 
 from __future__ import annotations
 
 import contextlib
-import signal
-import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,68 +43,34 @@ from torch import nn
 from pome_cli import __version__
 from pome_cli.envs.factory import make_envs
 from pome_cli.learning.agents import ActorCritic, build_agent
-from pome_cli.learning.ppo_loss import ppo_loss
+from pome_cli.learning.episodes import EpisodeStats
+from pome_cli.learning.minibatch import MinibatchGather
+from pome_cli.learning.ppo_loss import PPOLoss, ppo_loss
+from pome_cli.learning.rollout import RolloutBuffers
+from pome_cli.learning.sampling import sample_actions
+from pome_cli.learning.timing import PhaseTimer, StepRate
+from pome_cli.learning.transfer import StepTransfer
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import save_checkpoint
 from pome_cli.runs.config import Config
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.layout import RunLayout
+from pome_cli.runs.metrics import IterationMetrics
 from pome_cli.runs.run_logger import RunLogger
+from pome_cli.runs.runtime import (
+    StopFlag,
+    resolve_compile,
+    resolve_device,
+    resolve_precision,
+)
+from pome_cli.runs.seeds import SeedPlan
 from wrappers import PomeVectorWrapper
 
-__all__ = ["StopFlag", "TrainResult", "Trainer", "resolve_device"]
+__all__ = ["TrainResult", "Trainer", "make_optimizer"]
 
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` → CUDA when present, else CPU."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError("device 'cuda' was asked for but no CUDA device is available")
-    return torch.device(name)
-
-
-def native_bf16(device: torch.device, cpu_flags: str | None = None) -> bool:
-    """Whether ``device`` computes bf16 natively: a CUDA GPU that supports it, or a CPU with
-    AMX or AVX-512 BF16 (elsewhere bf16 is emulated and slower than fp32)."""
-    if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if cpu_flags is None:
-        try:
-            cpu_flags = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return False
-    return "amx_bf16" in cpu_flags or "avx512_bf16" in cpu_flags
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """``auto`` → ``bf16`` where the hardware has native bf16, else ``fp32``."""
-    if precision == "auto":
-        return "bf16" if native_bf16(device) else "fp32"
-    return precision
-
-
-class StopFlag:
-    """Set by SIGINT/SIGTERM while installed; the learner checks it between env steps."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def __bool__(self) -> bool:
-        return self.signum is not None
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        self.signum = signum
-
-    def install(self) -> StopFlag:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def uninstall(self) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-        self._previous.clear()
+LOSS_STATS = ("value_loss", "policy_loss", "entropy", "old_approx_kl", "approx_kl",
+              "kl_penalty", "clipfrac")
+"""The update's statistics, by their :class:`IterationMetrics` names, in one host copy."""
 
 
 @dataclass
@@ -107,19 +84,30 @@ class TrainResult:
     checkpoint: Path | None
 
 
-def sample_actions(
-    logits: torch.Tensor, generator: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Categorical sampling by the Gumbel-max trick with an explicit generator."""
-    u = torch.rand(logits.shape, generator=generator, device=logits.device)
-    u = u.clamp_(min=torch.finfo(u.dtype).tiny)
-    actions = torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
-    logprobs = torch.log_softmax(logits, dim=-1).gather(1, actions[:, None]).squeeze(1)
-    return actions, logprobs
+def make_optimizer(params: list[nn.Parameter], lr: float, eps: float) -> torch.optim.Adam:
+    """Adam with its fused kernel (CPU and CUDA): the same update as the per-parameter loop,
+    up to rounding, in one kernel per step instead of a dozen per parameter tensor."""
+    return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
 
 
-def _mean_or_nan(values: list[float] | list[int]) -> float:
-    return float(np.mean(values)) if values else float("nan")
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+    """Loads ``state`` into ``optimizer``, keeping its own implementation flags.
+
+    ``Optimizer.load_state_dict`` takes every group setting from the checkpoint, ``fused``
+    and ``foreach`` too: a checkpoint written by the per-parameter loop would switch the
+    fused kernel off. Those flags are restored, and the step counters moved to where the
+    fused kernel keeps them (float32, on the parameter's device).
+    """
+    flags = [{k: g.get(k) for k in ("fused", "foreach")} for g in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, kept in zip(optimizer.param_groups, flags, strict=True):
+        group.update(kept)
+        if not group.get("fused"):
+            continue
+        for p in group["params"]:
+            slot = optimizer.state.get(p, {})
+            if isinstance(slot.get("step"), torch.Tensor):
+                slot["step"] = slot["step"].to(device=p.device, dtype=torch.float32)
 
 
 def explained_variance(y_pred: np.ndarray, y_true: np.ndarray) -> float:
@@ -134,24 +122,25 @@ class Trainer:
     def __init__(self, cfg: Config, *, device: torch.device | None = None) -> None:
         self.cfg = cfg
         self.device = device if device is not None else resolve_device(cfg.device)
-        if cfg.torch_threads > 0:
-            torch.set_num_threads(cfg.torch_threads)
+        self.compile_mode = resolve_compile(cfg.compile, self.device)
+        self.seeds = SeedPlan(cfg.seed)
         self.raw_envs, self.spec = make_envs(cfg.env)
         single_obs = self.raw_envs.single_observation_space
         single_act = self.raw_envs.single_action_space
         # The agent and the wrapper's default model refuse spaces they cannot handle.
         try:
+            # The initial weights come from torch's CPU generator, seeded and then restored.
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(cfg.seed)
+                torch.default_generator.manual_seed(self.seeds.agent_init_seed)
                 agent = build_agent(single_obs, single_act)
             self.agent: ActorCritic = agent.to(self.device)
             if cfg.channels_last and len(single_obs.shape) == 3:
                 self.agent.use_channels_last()
             self.precision = resolve_precision(cfg.precision, self.device)
             self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
-            self.optimizer = torch.optim.Adam(
-                self.agent.parameters(), lr=cfg.ppo.learning_rate, eps=cfg.ppo.adam_eps
-            )
+            self.agent_parameters = list(self.agent.parameters())
+            self.optimizer = make_optimizer(self.agent_parameters, cfg.ppo.learning_rate,
+                                            cfg.ppo.adam_eps)
             self.envs = self._wrap(cfg)
         except ValueError as exc:
             self.raw_envs.close()
@@ -160,11 +149,31 @@ class Trainer:
         if cfg.channels_last and len(single_obs.shape) == 3 and hasattr(model, "use_channels_last"):
             model.use_channels_last()  # type: ignore[union-attr]
         self.action_generator = torch.Generator(device=self.device)
-        self.action_generator.manual_seed(cfg.seed)
+        self.action_generator.manual_seed(self.seeds.action_generator_seed)
         self.minibatch_generator = torch.Generator()
-        self.minibatch_generator.manual_seed(cfg.seed + 1)
+        self.minibatch_generator.manual_seed(self.seeds.minibatch_generator_seed)
         self.global_step = 0
         self.iteration = 0
+        # The frame layout of the agent's first convolution is also that of the rollout's
+        # observation buffer (and so of every minibatch gathered from it).
+        frames_first = len(single_obs.shape) == 3 and not self.agent.channels_last_input
+        self.obs_memory_format = (
+            self.agent.memory_format if frames_first else torch.contiguous_format
+        )
+        self.transfer = StepTransfer(
+            tuple(single_obs.shape),
+            torch.from_numpy(np.zeros(0, single_obs.dtype)).dtype,
+            cfg.env.num_envs,
+            self.device,
+        )
+        self.gather = MinibatchGather(self.autocast_dtype or torch.float32)
+        self.policy: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] = self.agent
+        self.minibatch_loss: Callable[..., PPOLoss] = self._minibatch_loss
+        if self.compile_mode != "none":
+            self.policy = torch.compile(self.agent, mode=self.compile_mode, dynamic=False)
+            self.minibatch_loss = torch.compile(
+                self._minibatch_loss, mode=self.compile_mode, dynamic=False
+            )
 
     def _wrap(self, cfg: Config) -> PomeVectorWrapper:
         """The POME wrapper over the raw envs, as the config says."""
@@ -184,7 +193,7 @@ class Trainer:
             model_max_grad_norm=cfg.ppo.max_grad_norm,
             frame_prediction=pome.frame_prediction,
             device=self.device,
-            seed=cfg.seed + 2,
+            seed=self.seeds.wrapper_seed,
             autocast_dtype=self.autocast_dtype,
         )
 
@@ -212,6 +221,7 @@ class Trainer:
             f"obs {tuple(obs.shape)} {obs.dtype} | actions {act.n} | "
             f"agent {agent_params:,} params | dynamics model {model_params:,} params | "
             f"target {self.cfg.pome.target} | device {self.device} {self.precision}"
+            + ("" if self.compile_mode == "none" else f" | compile {self.compile_mode}")
         )
 
     # ------------------------------------------------------------------ checkpointing
@@ -238,7 +248,7 @@ class Trainer:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restores a checkpoint's agent, optimizers, wrapper state, counters and RNGs."""
         self.agent.load_state_dict(state["agent"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        load_optimizer_state(self.optimizer, state["optimizer"])
         self.envs.load_state_dict(state["wrapper"])
         self.global_step = int(state["global_step"])
         self.iteration = int(state["iteration"])
@@ -276,6 +286,13 @@ class Trainer:
             return pome.model_lr
         return self.learning_rate(iteration)
 
+    def _apply_schedules(self, iteration: int) -> None:
+        """Sets the annealed learning rates and α of ``iteration``."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate(iteration)
+        self.envs.model_lr = self.model_lr(iteration)
+        self.envs.alpha = self.alpha(iteration)
+
     # ----------------------------------------------------------------------- training
     def train(
         self,
@@ -283,210 +300,268 @@ class Trainer:
         logger: RunLogger,
         *,
         stop: StopFlag | None = None,
-        on_iteration: Callable[[dict[str, Any]], None] | None = None,
+        on_iteration: Callable[[IterationMetrics], None] | None = None,
         on_episode: Callable[[int, float, int], None] | None = None,
         max_iterations: int | None = None,
     ) -> TrainResult:
         """Trains until ``num_iterations`` (or ``max_iterations`` more), or until stopped.
 
-        Writes ``checkpoints/latest.pt`` every ``checkpoint_every`` iterations and when
-        stopped, and ``checkpoints/final.pt`` at the end.
+        Each iteration is the paper's Algorithm 1: collect a rollout, take its advantages
+        from the wrapper, update the agent, log, checkpoint. Writes ``checkpoints/latest.pt``
+        every ``checkpoint_every`` iterations and when stopped, and ``checkpoints/final.pt``
+        at the end.
         """
-        cfg, dev = self.cfg, self.device
-        ckpt_dir = Path(run_dir) / "checkpoints"
-        num_steps, num_envs = cfg.ppo.num_steps, cfg.env.num_envs
-        obs_space = self.raw_envs.single_observation_space
-        obs_buf = torch.zeros((num_steps, num_envs, *obs_space.shape),
-                              dtype=torch.from_numpy(np.zeros(0, obs_space.dtype)).dtype,
-                              device=dev)
-        actions_buf = torch.zeros((num_steps, num_envs), dtype=torch.long, device=dev)
-        logprobs_buf = torch.zeros((num_steps, num_envs), device=dev)
-        logits_buf = torch.zeros(
-            (num_steps, num_envs, int(self.raw_envs.single_action_space.n)), device=dev
-        )
-        recent: deque[float] = deque(maxlen=100)
-
-        start_iteration = self.iteration + 1
-        end_iteration = cfg.num_iterations
+        layout = RunLayout(run_dir)
+        buffers = self._new_buffers()
+        sinks = [logger.log_episode] + ([on_episode] if on_episode is not None else [])
+        episodes = EpisodeStats(sinks)
+        step_rate = StepRate(self.global_step)
+        last_iteration = self.cfg.num_iterations
         if max_iterations is not None:
-            end_iteration = min(end_iteration, self.iteration + max_iterations)
-        env_seed = cfg.seed if self.iteration == 0 else cfg.seed + 7919 * self.iteration
-        next_obs, _ = self.envs.reset(seed=env_seed)
-        start_time, start_step = time.perf_counter(), self.global_step
+            last_iteration = min(last_iteration, self.iteration + max_iterations)
+        next_obs, _ = self.envs.reset(seed=self.seeds.env_reset_seed(self.iteration))
 
-        for iteration in range(start_iteration, end_iteration + 1):
+        for iteration in range(self.iteration + 1, last_iteration + 1):
             rng_at_start = self._rng_state()
-            lr = self.learning_rate(iteration)
-            for group in self.optimizer.param_groups:
-                group["lr"] = lr
-            self.envs.model_lr = self.model_lr(iteration)
-            self.envs.alpha = self.alpha(iteration)
-
-            t_rollout = time.perf_counter()
-            iter_scores: list[float] = []
-            iter_lengths: list[int] = []
-            info: dict[str, Any] = {}
-            policy_s = env_s = 0.0
-            for step in range(num_steps):
-                t0 = time.perf_counter()
-                obs_t = torch.from_numpy(next_obs).to(dev, non_blocking=True)
-                obs_buf[step] = obs_t
-                with torch.inference_mode(), self.autocast():
-                    logits, value = self.agent(obs_t)
-                    logits = logits.float()
-                    action, logprob = sample_actions(logits, self.action_generator)
-                actions_buf[step] = action
-                logprobs_buf[step] = logprob
-                logits_buf[step] = logits
-                self.envs.provide_values(value)
-                actions_np = action.cpu().numpy()
-                t1 = time.perf_counter()
-                next_obs, _, _, _, info = self.envs.step(actions_np)
-                t2 = time.perf_counter()
-                policy_s += t1 - t0
-                env_s += t2 - t1 - self.envs.last_step_wrapper_time_s
-                if "_episode" in info:
-                    step_now = self.global_step + (step + 1) * num_envs
-                    for i in np.flatnonzero(info["_episode"]):
-                        score = float(info["episode"]["r"][i])
-                        length = int(info["episode"]["l"][i])
-                        iter_scores.append(score)
-                        iter_lengths.append(length)
-                        recent.append(score)
-                        logger.log_episode(step_now, score, length)
-                        if on_episode is not None:
-                            on_episode(step_now, score, length)
-                # A signal during the rollout drops it; one that lands during its last step
-                # (where the wrapper trains its model on the rollout) lets the iteration
-                # finish, so that the checkpoint holds the state of one iteration boundary.
-                if stop and step < num_steps - 1:
-                    return self._interrupt(ckpt_dir, rng_at_start)
-            rollout_s = time.perf_counter() - t_rollout
-            self.global_step += num_steps * num_envs
-            rollout = info[self.envs.info_key]
-
-            t_update = time.perf_counter()
-            clip_coef = self.clip_coef(iteration)
-            stats = self._update(
-                obs_buf, actions_buf, logprobs_buf, logits_buf, rollout, clip_coef
-            )
-            update_s = time.perf_counter() - t_update
+            self._apply_schedules(iteration)
+            timer = PhaseTimer()
+            episodes.new_iteration()
+            with timer.phase("rollout"):
+                collected = self._collect_rollout(next_obs, buffers, episodes, timer, stop)
+            if collected is None:  # stopped during the rollout: it is dropped
+                return self._interrupt(layout, rng_at_start)
+            next_obs, last_info = collected
+            self.global_step += self.cfg.batch_size
+            rollout = self._advantages(last_info)
+            with timer.phase("update"):
+                losses = self._update(buffers, rollout, self.clip_coef(iteration))
             self.iteration = iteration
-
-            valid = rollout["valid"]
-            sps = (self.global_step - start_step) / max(time.perf_counter() - start_time, 1e-9)
-            metrics = {
-                "global_step": self.global_step,
-                "iteration": iteration,
-                "charts/SPS": sps,
-                "charts/learning_rate": lr,
-                "charts/clip_coef": clip_coef,
-                "charts/episodic_return": _mean_or_nan(iter_scores),
-                "charts/episodic_length": _mean_or_nan(iter_lengths),
-                **stats,
-                "pome/bonus_mean": float(rollout["bonuses"][valid].mean()),
-                "pome/bonus_abs_mean": float(np.abs(rollout["bonuses"][valid]).mean()),
-                "pome/discrepancy_median": rollout["discrepancy_median"],
-                "pome/alpha": rollout["alpha"] if cfg.pome.target == "pome" else float("nan"),
-                "pome/model_loss": rollout["model_loss"],
-                "pome/reward_model_loss": rollout["reward_model_loss"],
-                "pome/model_train_loss": rollout["model_train_loss"],
-                "time/rollout_s": rollout_s,
-                "time/env_s": env_s,
-                "time/policy_s": policy_s,
-                "time/advantages_s": rollout["advantage_time_s"],
-                "time/model_train_s": rollout["model_train_time_s"],
-                "time/update_s": update_s,
-                "recent_score": float(np.mean(recent)) if recent else float("nan"),
-            }
+            metrics = self._metrics(rollout, losses, episodes, timer, step_rate)
             logger.log_iteration(metrics)
             if on_iteration is not None:
                 on_iteration(metrics)
-            if iteration % cfg.checkpoint_every == 0 and iteration < cfg.num_iterations:
-                save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
+            self._checkpoint_on_cadence(layout)
             if stop:
-                return self._interrupt(ckpt_dir, None)
+                return self._interrupt(layout, None)
+        return self._finish(layout)
 
-        if self.iteration >= cfg.num_iterations:
-            state = self.state_dict()
-            save_checkpoint(ckpt_dir / "latest.pt", state)
-            save_checkpoint(ckpt_dir / "final.pt", state)
-            return TrainResult("finished", self.global_step, self.iteration, ckpt_dir / "final.pt")
-        save_checkpoint(ckpt_dir / "latest.pt", self.state_dict())
-        return TrainResult("paused", self.global_step, self.iteration, ckpt_dir / "latest.pt")
+    def _new_buffers(self) -> RolloutBuffers:
+        return RolloutBuffers.zeros(
+            self.cfg.ppo.num_steps,
+            self.cfg.env.num_envs,
+            self.raw_envs.single_observation_space,
+            int(self.raw_envs.single_action_space.n),
+            self.device,
+            obs_memory_format=self.obs_memory_format,
+        )
 
-    def _interrupt(self, ckpt_dir: Path, rng: dict[str, Any] | None) -> TrainResult:
+    def _collect_rollout(
+        self,
+        next_obs: np.ndarray,
+        buffers: RolloutBuffers,
+        episodes: EpisodeStats,
+        timer: PhaseTimer,
+        stop: StopFlag | None,
+    ) -> tuple[np.ndarray, dict[str, Any]] | None:
+        """Steps the envs ``num_steps`` times with the policy, filling ``buffers``.
+
+        Returns the next observations and the info of the rollout's last step, or ``None``
+        when ``stop`` is set before that step. A signal during the last step (where the
+        wrapper trains its model on the rollout) lets the iteration finish, so that the
+        checkpoint holds the state of one iteration boundary.
+        """
+        num_steps, num_envs = self.cfg.ppo.num_steps, self.cfg.env.num_envs
+        info: dict[str, Any] = {}
+        for step in range(num_steps):
+            with timer.phase("policy"):
+                actions = self._act(next_obs, step, buffers)
+            with timer.phase("env"):
+                next_obs, _, _, _, info = self.envs.step(actions)
+            timer.subtract("env", self.envs.last_step_wrapper_time_s)
+            episodes.record(info, self.global_step + (step + 1) * num_envs)
+            if stop and step < num_steps - 1:
+                return None
+        return next_obs, info
+
+    def _act(self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers) -> np.ndarray:
+        """Samples the policy at ``next_obs`` into step ``step`` of ``buffers``, hands its
+        values ``V(s)`` to the wrapper, and returns the actions for the envs.
+
+        The observations are copied once, into the rollout buffer (in its layout), and the
+        policy reads them there; actions and values come back to the host in one wait.
+        """
+        obs = self.transfer.upload(next_obs, buffers.obs[step])
+        with torch.inference_mode(), self.autocast():
+            self._mark_cudagraph_step()
+            logits, value = self.policy(obs)
+            logits = logits.float()
+            action, logprob = sample_actions(logits, self.action_generator)
+        buffers.actions[step] = action
+        buffers.logprobs[step] = logprob
+        buffers.logits[step] = logits
+        actions, values = self.transfer.download(action, value)
+        self.envs.provide_values(values)
+        return actions
+
+    def _mark_cudagraph_step(self) -> None:
+        """Under ``compile=reduce-overhead``: the outputs of the previous call of a compiled
+        function are not read any more (they are copied out or cloned), so its CUDA graph
+        may overwrite them."""
+        if self.compile_mode == "reduce-overhead":
+            torch.compiler.cudagraph_mark_step_begin()
+
+    def _advantages(self, last_info: dict[str, Any]) -> dict[str, Any]:
+        """The rollout's ``advantages``, ``returns``, ``values``, ``valid`` and the POME
+        diagnostics, which the wrapper puts in the info of the rollout's last step."""
+        return last_info[self.envs.info_key]
+
+    def _metrics(
+        self,
+        rollout: dict[str, Any],
+        losses: dict[str, float],
+        episodes: EpisodeStats,
+        timer: PhaseTimer,
+        step_rate: StepRate,
+    ) -> IterationMetrics:
+        """The record of the iteration just completed."""
+        bonuses = rollout["bonuses"][rollout["valid"]]
+        pome_target = self.cfg.pome.target == "pome"
+        return IterationMetrics(
+            global_step=self.global_step,
+            iteration=self.iteration,
+            sps=step_rate.per_second(self.global_step),
+            learning_rate=self.learning_rate(self.iteration),
+            clip_coef=self.clip_coef(self.iteration),
+            episodic_return=episodes.mean_score,
+            episodic_length=episodes.mean_length,
+            **losses,
+            bonus_mean=float(bonuses.mean()),
+            bonus_abs_mean=float(np.abs(bonuses).mean()),
+            discrepancy_median=rollout["discrepancy_median"],
+            alpha=rollout["alpha"] if pome_target else float("nan"),
+            model_loss=rollout["model_loss"],
+            reward_model_loss=rollout["reward_model_loss"],
+            model_train_loss=rollout["model_train_loss"],
+            rollout_s=timer.seconds("rollout"),
+            env_s=timer.seconds("env"),
+            policy_s=timer.seconds("policy"),
+            advantages_s=rollout["advantage_time_s"],
+            model_train_s=rollout["model_train_time_s"],
+            update_s=timer.seconds("update"),
+            recent_score=episodes.recent_mean_score,
+        )
+
+    # ------------------------------------------------------------------ checkpointing
+    def _checkpoint_on_cadence(self, layout: RunLayout) -> None:
+        """``latest.pt`` every ``checkpoint_every`` iterations (the last one: :meth:`_finish`)."""
+        every, last = self.cfg.checkpoint_every, self.cfg.num_iterations
+        if self.iteration % every == 0 and self.iteration < last:
+            save_checkpoint(layout.latest, self.state_dict())
+
+    def _finish(self, layout: RunLayout) -> TrainResult:
+        """``final.pt`` (and ``latest.pt``) after the last iteration; else ``latest.pt``."""
+        state = self.state_dict()
+        save_checkpoint(layout.latest, state)
+        if self.iteration >= self.cfg.num_iterations:
+            save_checkpoint(layout.final, state)
+            return TrainResult("finished", self.global_step, self.iteration, layout.final)
+        return TrainResult("paused", self.global_step, self.iteration, layout.latest)
+
+    def _interrupt(self, layout: RunLayout, rng: dict[str, Any] | None) -> TrainResult:
         """Saves the state of the last completed iteration (a partial rollout is dropped)."""
-        path = ckpt_dir / "latest.pt"
-        save_checkpoint(path, self.state_dict(rng))
-        return TrainResult("interrupted", self.global_step, self.iteration, path)
+        save_checkpoint(layout.latest, self.state_dict(rng))
+        return TrainResult("interrupted", self.global_step, self.iteration, layout.latest)
+
+    # ------------------------------------------------------------------------ update
+    def _minibatch_loss(
+        self, mb: dict[str, torch.Tensor], clip_coef: float | torch.Tensor
+    ) -> PPOLoss:
+        """The agent's forward pass on a gathered minibatch and its PPO loss (what
+        ``compile`` compiles)."""
+        ppo = self.cfg.ppo
+        with self.autocast():
+            logits, newvalue = self.agent(mb["obs"])
+        return ppo_loss(
+            logits,
+            newvalue,
+            mb["actions"],
+            mb["logprobs"],
+            mb["old_log_policy"],
+            mb["advantages"],
+            mb["returns"],
+            mb["values"],
+            mb["valid"],
+            clip_coef=clip_coef,
+            vf_coef=ppo.vf_coef,
+            ent_coef=ppo.ent_coef,
+            kl_coef=ppo.kl_coef,
+            norm_adv=ppo.norm_adv,
+            clip_vloss=ppo.clip_vloss,
+        )
 
     def _update(
-        self,
-        obs_buf: torch.Tensor,
-        actions_buf: torch.Tensor,
-        logprobs_buf: torch.Tensor,
-        logits_buf: torch.Tensor,
-        rollout: dict[str, Any],
-        clip_coef: float,
+        self, buffers: RolloutBuffers, rollout: dict[str, Any], clip_coef: float
     ) -> dict[str, float]:
-        """The PPO update over one rollout, with the clip range ``clip_coef``."""
+        """The PPO update over one rollout, with the clip range ``clip_coef``.
+
+        Returns the losses of the last minibatch (``clipfrac``: the mean over all of them)
+        and the critic's explained variance, by their :class:`IterationMetrics` names. Each
+        minibatch is gathered into buffers kept between minibatches
+        (:class:`~pome_cli.learning.minibatch.MinibatchGather`); nothing is read back to the
+        host inside an epoch.
+        """
         cfg, ppo, dev = self.cfg, self.cfg.ppo, self.device
         batch = cfg.batch_size
-        b_obs = obs_buf.reshape(batch, *obs_buf.shape[2:])
-        b_actions = actions_buf.reshape(batch)
-        b_logprobs = logprobs_buf.reshape(batch)
-        b_old_logp_all = torch.log_softmax(logits_buf.reshape(batch, -1), dim=-1)
-        b_advantages = torch.from_numpy(rollout["advantages"]).to(dev).reshape(batch)
-        b_returns = torch.from_numpy(rollout["returns"]).to(dev).reshape(batch)
-        b_values = torch.from_numpy(rollout["values"]).to(dev).reshape(batch)
-        b_valid = torch.from_numpy(rollout["valid"]).to(dev).reshape(batch).float()
+
+        def to_device(name: str) -> torch.Tensor:
+            return torch.from_numpy(rollout[name]).to(dev).reshape(batch)
+
+        sources = {
+            "obs": buffers.obs.reshape(batch, *buffers.obs.shape[2:]),
+            "actions": buffers.actions.reshape(batch),
+            "logprobs": buffers.logprobs.reshape(batch),
+            "old_log_policy": torch.log_softmax(buffers.logits.reshape(batch, -1), dim=-1),
+            "advantages": to_device("advantages"),
+            "returns": to_device("returns"),
+            "values": to_device("values"),
+            "valid": to_device("valid").float(),
+        }
+        # Compiled, the clip range is a tensor input: annealing it does not recompile.
+        clip: float | torch.Tensor = clip_coef
+        if self.compile_mode != "none":
+            clip = torch.tensor(clip_coef, dtype=torch.float32, device=dev)
 
         clipfracs: list[torch.Tensor] = []
-        approx_kl = torch.zeros((), device=dev)
         for _epoch in range(ppo.update_epochs):
             order = torch.randperm(batch, generator=self.minibatch_generator).to(dev)
             for mb_inds in order.split(cfg.minibatch_size):
-                with self.autocast():
-                    logits, newvalue = self.agent(b_obs[mb_inds])
-                terms = ppo_loss(
-                    logits,
-                    newvalue,
-                    b_actions[mb_inds],
-                    b_logprobs[mb_inds],
-                    b_old_logp_all[mb_inds],
-                    b_advantages[mb_inds],
-                    b_returns[mb_inds],
-                    b_values[mb_inds],
-                    b_valid[mb_inds],
-                    clip_coef=clip_coef,
-                    vf_coef=ppo.vf_coef,
-                    ent_coef=ppo.ent_coef,
-                    kl_coef=ppo.kl_coef,
-                    norm_adv=ppo.norm_adv,
-                    clip_vloss=ppo.clip_vloss,
-                )
+                mb = self.gather(sources, mb_inds)
+                self._mark_cudagraph_step()
+                terms = self.minibatch_loss(mb, clip)
                 self.optimizer.zero_grad(set_to_none=True)
                 terms.loss.backward()
-                nn.utils.clip_grad_norm_(self.agent.parameters(), ppo.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.agent_parameters, ppo.max_grad_norm)
                 self.optimizer.step()
-                clipfracs.append(terms.clipfrac)
-                approx_kl = terms.approx_kl
-            if ppo.target_kl is not None and float(approx_kl) > ppo.target_kl:
+                # A clone: a CUDA graph's next replay overwrites its outputs.
+                clipfracs.append(terms.clipfrac.clone())
+            if ppo.target_kl is not None and float(terms.approx_kl) > ppo.target_kl:
                 break
 
+        stats = torch.stack([
+            terms.value_loss.detach(),
+            terms.policy_loss.detach(),
+            terms.entropy.detach(),
+            terms.old_approx_kl,
+            terms.approx_kl,
+            terms.kl.detach(),
+            torch.stack(clipfracs).mean(),
+        ]).tolist()  # the update's one host synchronisation (besides target_kl's)
         valid = rollout["valid"].reshape(-1)
         y_pred = rollout["values"].reshape(-1)[valid]
         y_true = rollout["returns"].reshape(-1)[valid]
         return {
-            "losses/value_loss": float(terms.value_loss.detach()),
-            "losses/policy_loss": float(terms.policy_loss.detach()),
-            "losses/entropy": float(terms.entropy.detach()),
-            "losses/old_approx_kl": float(terms.old_approx_kl),
-            "losses/approx_kl": float(terms.approx_kl),
-            "losses/clipfrac": float(torch.stack(clipfracs).mean()),
-            "losses/explained_variance": explained_variance(y_pred, y_true),
-            "losses/kl_penalty": float(terms.kl.detach()),
+            **dict(zip(LOSS_STATS, stats, strict=True)),
+            "explained_variance": explained_variance(y_pred, y_true),
         }
 
     def close(self) -> None:

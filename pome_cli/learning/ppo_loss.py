@@ -53,7 +53,7 @@ def ppo_loss(
     old_values: torch.Tensor,
     valid: torch.Tensor,
     *,
-    clip_coef: float,
+    clip_coef: float | torch.Tensor,
     vf_coef: float,
     ent_coef: float,
     kl_coef: float = 0.0,
@@ -72,7 +72,9 @@ def ppo_loss(
         returns: ``(B,)`` ``Â_t + V_t``, the regression target of ``L_v``.
         old_values: ``(B,)`` ``V_t`` from the rollout (for ppo2's value clipping).
         valid: ``(B,)`` 1 for transitions, 0 for samples that are none.
-        clip_coef: the clip range ``ε`` of the ratio (and of the value, when clipped).
+        clip_coef: the clip range ``ε`` of the ratio (and of the value, when clipped); a
+            number, or a 0-d tensor (what a compiled update passes, so that annealing ``ε``
+            does not recompile it).
         vf_coef: ``c_v``.
         ent_coef: ``c_ent``.
         kl_coef: ``β``.

@@ -1,9 +1,18 @@
 """The typed configuration of ``pome run``: one schema, presets merged over it, overrides.
 
 Resolution order (later wins): the schema's defaults, ``presets/<name>.yaml`` or a config
-file of one's own (``*.yaml``, its ``base:`` chain first), the CLI's options (``--env``,
+file of one's own (``*.yaml``), each over its ``base:`` chain, the CLI's options (``--env``,
 ``--seed``, ...), then ``KEY=VALUE`` dotlist overrides. Derived sizes (``batch_size``,
 ``minibatch_size``, ``num_iterations``) are properties of :class:`Config`, never set.
+
+Presets inherit as config files do: ``presets/atari-nondecay.yaml`` is ``base: _atari``, its
+description and its ``pome.*`` lines. A preset whose name starts with ``_`` is a base (one
+environment family's protocol): presets and config files build on it, ``pome presets`` does
+not list it and ``pome run`` refuses it, since a run of a base would be no variant of the
+paper's and its run directories would match no preset in a report.
+
+The allowed names of ``pome.target`` are the wrapper's own (:data:`wrappers.TARGETS`), so a
+target added there is accepted, and suggested, here.
 """
 
 from __future__ import annotations
@@ -17,14 +26,19 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from functools import cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.layout import CONFIG_FILE, RunLayout
 from pome_cli.runs.suggest import did_you_mean
+from wrappers.choices import FRAME_PREDICTIONS, TARGETS
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable  # Python 3.11+; only for type checkers
 
 DEFAULT_PRESET = "atari-nondecay"
 """The preset of a bare ``pome run``."""
@@ -34,6 +48,19 @@ BASE_KEY = "base"
 """The key of a config file naming what it builds on: a preset, or a file beside it."""
 DERIVED_KEYS = ("batch_size", "minibatch_size", "num_iterations")
 """Properties of :class:`Config`, computed from other keys; a config never sets them."""
+BASE_PREFIX = "_"
+"""A preset whose name starts with this is a base: others build on it, it is not run."""
+
+SCHEDULES = ("constant", "linear")
+"""``ppo.clip_schedule`` and ``pome.alpha_schedule``: held, or annealed linearly to 0."""
+PRECISIONS = ("fp32", "bf16", "auto")
+"""``precision``: fp32, bf16 autocast, or bf16 where the hardware has it natively."""
+DEVICES = ("auto", "cpu", "cuda")
+"""``device``, besides ``cuda:N``."""
+VECTORIZATIONS = ("sync", "async")
+"""``env.vectorization`` of Gymnasium envs."""
+COMPILE_MODES = ("none", "default", "reduce-overhead")
+"""``compile``: eager, ``torch.compile`` (inductor), or ``torch.compile`` with CUDA graphs."""
 
 
 @dataclass
@@ -156,6 +183,10 @@ class Config:
     """'fp32', 'bf16' (autocast for convolutions and matmuls; losses stay fp32), or 'auto'."""
     channels_last: bool = True
     """Frame networks: channels-last memory layout (same math, faster CPU convolutions)."""
+    compile: str = "none"
+    """torch.compile of the rollout's policy forward and the update's forward and loss:
+    'none' (eager), 'default' (inductor; compiles for a minute or more at the start) or
+    'reduce-overhead' (inductor with CUDA graphs; CUDA only)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     pome: PomeConfig = field(default_factory=PomeConfig)
@@ -186,7 +217,6 @@ def _validate(cfg: Config) -> None:
 
     env, ppo, pome = cfg.env, cfg.ppo, cfg.pome
     need(env.num_envs >= 1, f"env.num_envs must be >= 1, got {env.num_envs}")
-    need(env.vectorization in ("sync", "async"), "env.vectorization must be 'sync' or 'async'")
     need(env.max_episode_frames is None or env.max_episode_frames >= 1,
          f"env.max_episode_frames must be >= 1 or null, got {env.max_episode_frames}")
     need(ppo.num_steps >= 1, f"ppo.num_steps must be >= 1, got {ppo.num_steps}")
@@ -209,22 +239,47 @@ def _validate(cfg: Config) -> None:
     need(ppo.clip_coef > 0, "ppo.clip_coef must be > 0")
     need(ppo.max_grad_norm > 0, "ppo.max_grad_norm must be > 0")
     need(ppo.kl_coef >= 0, "ppo.kl_coef must be >= 0")
-    need(ppo.clip_schedule in ("constant", "linear"),
-         f"ppo.clip_schedule must be 'constant' or 'linear', got {ppo.clip_schedule!r}")
-    need(pome.target in ("pome", "model_free", "model_based"),
-         f"pome.target must be 'pome', 'model_free' or 'model_based', got {pome.target!r}")
     need(math.isfinite(pome.alpha) and pome.alpha >= 0, "pome.alpha must be >= 0")
-    need(pome.alpha_schedule in ("constant", "linear"),
-         f"pome.alpha_schedule must be 'constant' or 'linear', got {pome.alpha_schedule!r}")
     need(pome.model_epochs >= 0, "pome.model_epochs must be >= 0")
     need(pome.model_minibatches >= 1, "pome.model_minibatches must be >= 1")
-    need(pome.frame_prediction in ("newest", "all"),
-         "pome.frame_prediction must be 'newest' or 'all'")
-    need(cfg.device in ("auto", "cpu", "cuda") or cfg.device.startswith("cuda:"),
-         f"device must be 'auto', 'cpu' or 'cuda', got {cfg.device!r}")
     need(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
-    need(cfg.precision in ("fp32", "bf16", "auto"),
-         f"precision must be fp32, bf16 or auto, got {cfg.precision!r}")
+    for key, allowed in choices().items():
+        problem = _choice_problem(key, _get(cfg, key), allowed)
+        need(problem is None, problem or "")
+
+
+def choices() -> dict[str, tuple[str, ...]]:
+    """The allowed values of every key that names one of a few choices (``pome.target`` and
+    ``pome.frame_prediction`` are the wrapper's own, from the torch-free ``wrappers.choices``).
+    """
+    return {
+        "device": DEVICES,
+        "precision": PRECISIONS,
+        "compile": COMPILE_MODES,
+        "env.vectorization": VECTORIZATIONS,
+        "ppo.clip_schedule": SCHEDULES,
+        "pome.target": TARGETS,
+        "pome.alpha_schedule": SCHEDULES,
+        "pome.frame_prediction": FRAME_PREDICTIONS,
+    }
+
+
+def _choice_problem(key: str, value: Any, allowed: tuple[str, ...]) -> str | None:
+    """Why ``value`` is not one of ``allowed`` (with a suggestion), or ``None`` when it is."""
+    if value in allowed or (key == "device" and str(value).startswith("cuda:")):
+        return None
+    quoted = ", ".join(f"'{a}'" for a in allowed)
+    cuda_n = " (or 'cuda:N')" if key == "device" else ""
+    return (f"{key} must be one of {quoted}{cuda_n}, got {value!r}"
+            f"{did_you_mean(str(value), allowed)}")
+
+
+def _get(cfg: Config, key: str) -> Any:
+    """The value of a dotted key of ``cfg``."""
+    value: Any = cfg
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
 
 
 # --------------------------------------------------------------------------- schema keys
@@ -243,7 +298,8 @@ def config_keys(schema: type = Config, prefix: str = "") -> list[str]:
 
 @cache
 def field_docs(schema: type = Config, prefix: str = "") -> dict[str, str]:
-    """The one-line doc of every dotted key, read from the attribute docstrings above."""
+    """The one-line doc of every dotted key, read from the attribute docstrings above (what
+    :func:`to_yaml` writes with ``docs``)."""
     docs: dict[str, str] = {}
     tree = ast.parse(inspect.getsource(schema))
     body = tree.body[0].body  # type: ignore[attr-defined]
@@ -308,27 +364,73 @@ def parse_overrides(overrides: list[str]) -> DictConfig:
 
 
 # ------------------------------------------------------------------------------- presets
+def _preset_dir() -> Traversable:
+    """Where the presets ship: the package data ``pome_cli.presets``."""
+    return resources.files("pome_cli.presets")
+
+
+def _preset_stems() -> list[str]:
+    return sorted(p.name[: -len(".yaml")] for p in _preset_dir().iterdir()
+                  if p.name.endswith(".yaml"))
+
+
 def preset_names() -> list[str]:
-    """The presets that ship with the package, sorted."""
-    files = resources.files("pome_cli.presets")
-    return sorted(p.name[: -len(".yaml")] for p in files.iterdir() if p.name.endswith(".yaml"))
+    """The presets that ship with the package, sorted; the bases they build on left out."""
+    return [name for name in _preset_stems() if not name.startswith(BASE_PREFIX)]
+
+
+def base_names() -> list[str]:
+    """The bases that ship with the package (``_atari``, ...), sorted: for ``base:`` only."""
+    return [name for name in _preset_stems() if name.startswith(BASE_PREFIX)]
 
 
 def load_preset(name: str) -> DictConfig:
-    """The preset's YAML as a DictConfig; :class:`UserError` if it does not exist."""
-    names = preset_names()
-    if name not in names:
+    """The preset over its ``base:`` chain; :class:`UserError` if it does not exist or is a
+    base (a base is only built on)."""
+    if name in base_names():
         raise UserError(
-            f"unknown preset '{name}'{did_you_mean(name, names)}; known presets: "
-            + ", ".join(names)
+            f"'{name}' is a base that presets build on (base: {name}), not a preset to run; "
+            "known presets: " + ", ".join(preset_names())
         )
-    text = resources.files("pome_cli.presets").joinpath(f"{name}.yaml").read_text()
-    cfg = OmegaConf.create(text)
-    check_keys(OmegaConf.to_container(cfg), f"preset '{name}'")  # type: ignore[arg-type]
-    return cfg  # type: ignore[return-value]
+    return _load_source(_preset_source(name, preset_names()), ())
 
 
 # -------------------------------------------------------------------------- config files
+@dataclass(frozen=True)
+class _Source:
+    """One YAML layer to load: a shipped preset or a config file of one's own."""
+
+    where: str
+    """How errors name it, before ``:LINE``: the file's path, or ``presets/NAME.yaml``."""
+    name: str
+    """How a ``base:`` cycle names it: the file's name, or the preset's."""
+    identity: str
+    """What a cycle is detected by: the resolved path, or ``preset:NAME``."""
+    text: str
+    directory: Path | None
+    """Where a relative ``base: x.yaml`` is looked up; ``None``: a preset, bases are presets."""
+
+
+def _preset_source(name: str, known: list[str]) -> _Source:
+    if name not in known:
+        raise UserError(
+            f"unknown preset '{name}'{did_you_mean(name, known)}; known presets: "
+            + ", ".join(known)
+        )
+    text = _preset_dir().joinpath(f"{name}.yaml").read_text()
+    return _Source(f"presets/{name}.yaml", name, f"preset:{name}", text, None)
+
+
+def _file_source(path: Path) -> _Source:
+    if not path.is_file():
+        raise UserError(f"config file {path} does not exist")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"cannot read config file {path}: {_one_line(exc)}") from None
+    return _Source(str(path), path.name, str(path.resolve()), text, path.parent)
+
+
 def is_config_file(name: str) -> bool:
     """Whether a ``--preset``/``--presets`` item names a config file (``*.yaml``)."""
     return name.lower().endswith(CONFIG_SUFFIXES)
@@ -340,43 +442,42 @@ def source_label(name: str) -> str:
 
 
 def load_source(name: str) -> DictConfig:
-    """A preset (by name) or a config file (by path, its ``base:`` chain merged under it)."""
+    """A preset (by name) or a config file (by path), its ``base:`` chain merged under it."""
     return load_config_file(Path(name)) if is_config_file(name) else load_preset(name)
 
 
-def load_config_file(path: Path, chain: tuple[Path, ...] = ()) -> DictConfig:
+def load_config_file(path: Path) -> DictConfig:
     """A config file of one's own over its ``base:`` chain; errors name the file and line."""
-    path = Path(path).expanduser()
-    if not path.is_file():
-        raise UserError(f"config file {path} does not exist")
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"cannot read config file {path}: {_one_line(exc)}") from None
-    data = _parse_file(path, text)
-    lines = key_lines(text)
+    return _load_source(_file_source(Path(path).expanduser()), ())
+
+
+def _load_source(source: _Source, chain: tuple[_Source, ...]) -> DictConfig:
+    """``source`` checked key by key and merged over its ``base:`` chain (``chain``: the
+    sources that build on it, to detect a cycle)."""
+    data = _parse_file(source.where, source.text)
+    lines = key_lines(source.text)
     base = data.pop(BASE_KEY, None)
-    _check_file_keys(path, data, lines)
+    _check_file_keys(source.where, data, lines)
     layer = OmegaConf.create(data)
-    _check_file_types(path, layer, lines)
+    _check_file_types(source.where, layer, lines)
     if base is None:
         return layer
-    below = _load_base(path, base, lines.get(BASE_KEY, 1), (*chain, path.resolve()))
+    below = _load_base(source, base, lines.get(BASE_KEY, 1), (*chain, source))
     return OmegaConf.merge(below, layer)  # type: ignore[return-value]
 
 
-def _parse_file(path: Path, text: str) -> dict[str, Any]:
+def _parse_file(where: str, text: str) -> dict[str, Any]:
     try:
         data = OmegaConf.to_container(OmegaConf.create(text)) if text.strip() else {}
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         line = f":{mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or _one_line(exc)
-        raise UserError(f"{path}{line}: YAML syntax error: {problem}") from None
+        raise UserError(f"{where}{line}: YAML syntax error: {problem}") from None
     except OmegaConfBaseException as exc:
-        raise UserError(f"{path}: {_one_line(exc)}") from None
+        raise UserError(f"{where}: {_one_line(exc)}") from None
     if not isinstance(data, dict):
-        raise UserError(f"{path}:1: a config file must be a mapping of keys to values")
+        raise UserError(f"{where}:1: a config file must be a mapping of keys to values")
     return data
 
 
@@ -409,41 +510,50 @@ def _line_of(key: str, lines: dict[str, int]) -> int:
     return 1
 
 
-def _check_file_keys(path: Path, data: dict[str, Any], lines: dict[str, int]) -> None:
+def _check_file_keys(where: str, data: dict[str, Any], lines: dict[str, int]) -> None:
     for key in _flatten(data):
         problem = key_problem(key)
         if problem is not None:
-            raise UserError(f"{path}:{_line_of(key, lines)}: {problem}")
+            raise UserError(f"{where}:{_line_of(key, lines)}: {problem}")
 
 
-def _check_file_types(path: Path, layer: DictConfig, lines: dict[str, int]) -> None:
+def _check_file_types(where: str, layer: DictConfig, lines: dict[str, int]) -> None:
     try:
         OmegaConf.merge(OmegaConf.structured(Config), layer)
     except OmegaConfBaseException as exc:
         key = str(getattr(exc, "full_key", None) or "?")
         value = getattr(exc, "value", None)
         raise UserError(
-            f"{path}:{_line_of(key, lines)}: {key}={value!r} has the wrong type: "
+            f"{where}:{_line_of(key, lines)}: {key}={value!r} has the wrong type: "
             f"{_one_line(exc)}"
         ) from None
 
 
-def _load_base(path: Path, base: Any, line: int, chain: tuple[Path, ...]) -> DictConfig:
-    where = f"{path}:{line}"
+def _load_base(source: _Source, base: Any, line: int, chain: tuple[_Source, ...]) -> DictConfig:
+    """The ``base:`` of ``source`` (at ``line``), loaded over its own chain.
+
+    A config file's base is a preset, a base or a file beside it; a preset's is a preset or a
+    base. Errors are one line naming ``source`` and ``line``.
+    """
+    where = f"{source.where}:{line}"
     if not isinstance(base, str) or not base.strip():
         raise UserError(f"{where}: base must be a preset name or a .yaml path, got {base!r}")
     if not is_config_file(base):
         try:
-            return load_preset(base)
+            below = _preset_source(base, preset_names() + base_names())
         except UserError as exc:
             raise UserError(f"{where}: base: {exc}") from None
-    target = path.parent / Path(base).expanduser()
-    if not target.is_file():
-        raise UserError(f"{where}: base file {target} does not exist")
-    if target.resolve() in chain:
-        cycle = " -> ".join(p.name for p in (*chain, target.resolve()))
+    elif source.directory is None:
+        raise UserError(f"{where}: a preset's base must be a preset or a base, not a file ({base})")
+    else:
+        target = source.directory / Path(base).expanduser()
+        if not target.is_file():
+            raise UserError(f"{where}: base file {target} does not exist")
+        below = _file_source(target)
+    if below.identity in {s.identity for s in chain}:
+        cycle = " -> ".join(s.name for s in (*chain, below))
         raise UserError(f"{where}: base cycle: {cycle}")
-    return load_config_file(target, chain)
+    return _load_source(below, chain)
 
 
 def resolved_content(name: str) -> str:
@@ -455,9 +565,9 @@ def diff_source(name: str) -> str:
     """What ``pome config diff`` resolves for ``name``: a run directory means its config.yaml."""
     path = Path(name).expanduser()
     if path.is_dir():
-        config = path / "config.yaml"
+        config = RunLayout(path).config
         if not config.is_file():
-            raise UserError(f"{path} is a directory without config.yaml (not a run directory)")
+            raise UserError(f"{path} is a directory without {CONFIG_FILE} (not a run directory)")
         return str(config)
     return name
 
@@ -524,9 +634,31 @@ def _nest(flat: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def to_yaml(cfg: Config) -> str:
-    """The resolved config as YAML."""
-    return OmegaConf.to_yaml(OmegaConf.structured(cfg))
+def to_yaml(cfg: Config, *, docs: bool = False) -> str:
+    """The resolved config as YAML; with ``docs``, every key under a comment holding its
+    one-line doc (``pome presets show --docs``: a commented template for a config file)."""
+    text = OmegaConf.to_yaml(OmegaConf.structured(cfg))
+    return _with_docs(text) if docs else text
+
+
+def _with_docs(text: str) -> str:
+    """``text`` (YAML of a whole config) with each key's doc as a comment line above it."""
+    docs = {**_group_docs(), **field_docs()}
+    key_at = {line: key for key, line in key_lines(text).items()}
+    out = []
+    for number, line in enumerate(text.splitlines(keepends=True), start=1):
+        doc = docs.get(key_at.get(number, ""))
+        if doc:
+            indent = line[: len(line) - len(line.lstrip(" "))]
+            out.append(f"{indent}# {' '.join(doc.split())}\n")
+        out.append(line)
+    return "".join(out)
+
+
+def _group_docs() -> dict[str, str]:
+    """The first docstring line of each group (``env``, ``ppo``, ``pome``)."""
+    groups = {f.name: f.default_factory for f in fields(Config) if callable(f.default_factory)}
+    return {name: (inspect.getdoc(kind) or "").split("\n")[0] for name, kind in groups.items()}
 
 
 def to_dict(cfg: Config) -> dict[str, Any]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from typing import Any
@@ -18,12 +17,7 @@ from rich.progress import (
 )
 
 from pome_cli.runs import formatting
-
-
-
-
-
-
+from pome_cli.runs.metrics import IterationMetrics
 
 
 class TrainingProgress:
@@ -64,18 +58,13 @@ class TrainingProgress:
         if self._progress is not None:
             self._progress.stop()
 
-    def update(self, metrics: dict[str, Any]) -> None:
-        step = int(metrics["global_step"])
-        sps = metrics.get("charts/SPS", float("nan"))
-        score = metrics.get("recent_score", float("nan"))
-        alpha = metrics.get("pome/alpha", float("nan"))
+    def update(self, metrics: IterationMetrics) -> None:
+        """Shows one iteration's record (the ``on_iteration`` callback of ``Trainer.train``)."""
+        step, sps = metrics.global_step, metrics.sps
+        score, alpha = formatting.number(metrics.recent_score), formatting.number(metrics.alpha, 3)
         if self._progress is not None:
             self._progress.update(
-                self._task,
-                completed=step,
-                sps=f"{sps:,.0f}",
-                score=formatting.number(score),
-                alpha=formatting.number(alpha, 3),
+                self._task, completed=step, sps=f"{sps:,.0f}", score=score, alpha=alpha
             )
             return
         now = time.monotonic()
@@ -84,7 +73,7 @@ class TrainingProgress:
             eta = (self.total - step) / sps if sps and sps > 0 else float("nan")
             print(
                 f"[{self.title}] step {step:,}/{self.total:,} | {sps:,.0f} SPS | "
-                f"score {formatting.number(score)} | α {formatting.number(alpha, 3)} | ETA {formatting.clock(eta)}",
+                f"score {score} | α {alpha} | ETA {formatting.clock(eta)}",
                 file=sys.stderr,
                 flush=True,
             )

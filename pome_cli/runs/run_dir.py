@@ -1,9 +1,9 @@
 """Run directories: created atomically, recognised when resumed.
 
-A run directory holds ``config.yaml`` (the resolved config), ``metrics.csv``,
-``episodes.csv``, ``tensorboard/`` and ``checkpoints/{latest,final}.pt``. It is first built
-under a temporary name beside its target and renamed into place once ``config.yaml`` is
-written, so a directory with the run's name is always a complete run directory.
+What a run directory holds, and under which names, is :mod:`pome_cli.runs.layout`. A new one
+is first built under a temporary name beside its target and renamed into place once its
+config file is written, so a directory with the run's name is always a complete run
+directory.
 """
 
 from __future__ import annotations
@@ -17,9 +17,10 @@ from pathlib import Path
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.config import Config
 from pome_cli.runs.errors import UserError
+from pome_cli.runs.layout import CHECKPOINTS_DIR, CONFIG_FILE, RunLayout
 
-CONFIG_FILE = "config.yaml"
-CHECKPOINTS = "checkpoints"
+CHECKPOINTS = CHECKPOINTS_DIR
+"""The checkpoints folder's name (kept for the callers written before :mod:`layout`)."""
 
 
 def default_run_dir(cfg: Config, preset: str, display: str, root: Path = Path("runs")) -> Path:
@@ -29,7 +30,7 @@ def default_run_dir(cfg: Config, preset: str, display: str, root: Path = Path("r
 
 
 def create_run_dir(path: Path, cfg: Config) -> Path:
-    """Creates ``path`` with its ``config.yaml`` atomically; refuses an existing non-empty one."""
+    """Creates ``path`` with its config file atomically; refuses an existing non-empty one."""
     path = Path(path)
     if path.exists() and (not path.is_dir() or any(path.iterdir())):
         hint = " use --resume to continue it," if is_run_dir(path) else ""
@@ -37,8 +38,9 @@ def create_run_dir(path: Path, cfg: Config) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
     try:
-        (tmp / CHECKPOINTS).mkdir()
-        (tmp / CONFIG_FILE).write_text(config_mod.to_yaml(cfg))
+        staged = RunLayout(tmp)
+        staged.checkpoints.mkdir()
+        staged.config.write_text(config_mod.to_yaml(cfg))
         if path.exists():
             path.rmdir()
         os.replace(tmp, path)
@@ -49,13 +51,13 @@ def create_run_dir(path: Path, cfg: Config) -> Path:
 
 
 def is_run_dir(path: Path) -> bool:
-    """Whether ``path`` looks like a run directory (has ``config.yaml``)."""
-    return (Path(path) / CONFIG_FILE).is_file()
+    """Whether ``path`` looks like a run directory (has its config file)."""
+    return RunLayout(path).is_run_dir()
 
 
 def checkpoint_path(path: Path, which: str) -> Path:
-    """``path/checkpoints/<which>.pt``."""
-    return Path(path) / CHECKPOINTS / f"{which}.pt"
+    """The checkpoint ``which`` (``"latest"``, ``"final"``) of the run directory ``path``."""
+    return RunLayout(path).checkpoint(which)
 
 
 def require_run_dir(path: Path) -> Path:
@@ -72,8 +74,9 @@ def load_run_config(path: Path) -> Config:
     """The config a run directory was started with."""
     from omegaconf import OmegaConf
 
+    config = RunLayout(path).config
     try:
-        data = OmegaConf.to_container(OmegaConf.load(Path(path) / CONFIG_FILE))
+        data = OmegaConf.to_container(OmegaConf.load(config))
     except Exception as exc:
-        raise UserError(f"cannot read {Path(path) / CONFIG_FILE}: {exc}") from None
+        raise UserError(f"cannot read {config}: {exc}") from None
     return config_mod.from_dict(data)  # type: ignore[arg-type]

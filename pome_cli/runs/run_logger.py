@@ -1,6 +1,7 @@
 """What a run writes while it trains: metrics.csv, episodes.csv, TensorBoard, W&B.
 
-* ``metrics.csv``: one row per iteration, first column ``global_step``, names as in CleanRL.
+* ``metrics.csv``: one row per iteration, the columns of
+  :class:`~pome_cli.runs.metrics.IterationMetrics` (first ``global_step``, names as in CleanRL).
 * ``episodes.csv``: ``global_step,score,length``, one row per finished game (raw score).
 * ``tensorboard/``: the same metrics as TensorBoard scalars.
 * W&B (``--track``): offline when there are no credentials; it never blocks the run.
@@ -13,45 +14,16 @@ import math
 import netrc
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from pome_cli.runs.checkpoint import atomic_write_text
 from pome_cli.runs import formatting
-
-METRIC_COLUMNS = (
-    "global_step",
-    "iteration",
-    "charts/SPS",
-    "charts/learning_rate",
-    "charts/clip_coef",
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "losses/value_loss",
-    "losses/policy_loss",
-    "losses/entropy",
-    "losses/old_approx_kl",
-    "losses/approx_kl",
-    "losses/clipfrac",
-    "losses/explained_variance",
-    "losses/kl_penalty",
-    "pome/bonus_mean",
-    "pome/bonus_abs_mean",
-    "pome/discrepancy_median",
-    "pome/alpha",
-    "pome/model_loss",
-    "pome/reward_model_loss",
-    "pome/model_train_loss",
-    "time/rollout_s",
-    "time/env_s",
-    "time/policy_s",
-    "time/advantages_s",
-    "time/model_train_s",
-    "time/update_s",
-)
-"""The columns of ``metrics.csv``, in order."""
+from pome_cli.runs.checkpoint import atomic_write_text
+from pome_cli.runs.metrics import METRIC_COLUMNS, check_keys
 
 EPISODE_COLUMNS = ("global_step", "score", "length")
+"""The columns of ``episodes.csv``, in order."""
 
 
 def _keep_rows_until(path: Path, columns: tuple[str, ...], last_step: int) -> None:
@@ -78,9 +50,6 @@ def _have_wandb_credentials() -> bool:
         return netrc.netrc().authenticators("api.wandb.ai") is not None
     except (FileNotFoundError, netrc.NetrcParseError, OSError):
         return False
-
-
-
 
 class RunLogger:
     """Writes the run's metrics and finished games; ``resume_step`` trims rows past it."""
@@ -154,8 +123,11 @@ class RunLogger:
             self._tb.add_scalar("charts/episodic_return", score, global_step)
             self._tb.add_scalar("charts/episodic_length", length, global_step)
 
-    def log_iteration(self, metrics: dict[str, Any]) -> None:
-        self._metrics.write(",".join(formatting.exact(metrics.get(c, float("nan"))) for c in METRIC_COLUMNS))
+    def log_iteration(self, metrics: Mapping[str, Any]) -> None:
+        """Writes one iteration's record (an :class:`~pome_cli.runs.metrics.IterationMetrics`,
+        or a mapping with exactly its names: a missing or unknown one raises ``ValueError``)."""
+        check_keys(metrics)
+        self._metrics.write(",".join(formatting.exact(metrics[c]) for c in METRIC_COLUMNS))
         self._metrics.write("\n")
         self._metrics.flush()
         self._episodes.flush()

@@ -1,0 +1,140 @@
+"""The process-wide runtime of a run, in one place: device, precision, threads, signals.
+
+Building a :class:`~pome_cli.learning.learner.Trainer` changes no process-wide setting. The
+entry points (``pome run``, ``pome eval``) resolve the device here, set torch's thread count
+with :func:`torch_threads` and install the SIGINT/SIGTERM handlers of a :class:`StopFlag`,
+each for the duration of a ``with`` block that restores the previous setting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pome_cli.runs.errors import UserError
+
+__all__ = [
+    "StopFlag",
+    "cpu_cores",
+    "native_bf16",
+    "resolve_compile",
+    "resolve_device",
+    "resolve_precision",
+    "torch_threads",
+]
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` → CUDA when present, else CPU; a CUDA device that is not there is a
+    :class:`UserError` (one line), not a CUDA error at the first tensor."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UserError(f"unknown device {name!r} (expected auto, cpu, cuda or cuda:N)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"device {name!r} was asked for but no CUDA device is available")
+        count = torch.cuda.device_count()
+        if device.index is not None and device.index >= count:
+            visible = os.environ.get("CUDA_VISIBLE_DEVICES", "unset")
+            raise UserError(f"device {name!r} was asked for but {count} CUDA device(s) are "
+                            f"visible (CUDA_VISIBLE_DEVICES={visible})")
+    return device
+
+
+def resolve_compile(mode: str, device: torch.device) -> str:
+    """The ``compile`` mode for ``device``: ``reduce-overhead`` (CUDA graphs) needs CUDA.
+
+    On another device it is refused with one line rather than silently compiled without the
+    graphs it asks for.
+    """
+    if mode == "reduce-overhead" and device.type != "cuda":
+        raise UserError(
+            f"compile=reduce-overhead captures CUDA graphs and needs a CUDA device, not "
+            f"{device.type}; use compile=default (inductor) or compile=none"
+        )
+    return mode
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask: what Ray, taskset or a
+    container's cpuset leave it), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def native_bf16(device: torch.device, cpu_flags: str | None = None) -> bool:
+    """Whether ``device`` computes bf16 natively: a CUDA GPU that supports it, or a CPU with
+    AMX or AVX-512 BF16 (elsewhere bf16 is emulated and slower than fp32)."""
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if cpu_flags is None:
+        try:
+            cpu_flags = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return False
+    return "amx_bf16" in cpu_flags or "avx512_bf16" in cpu_flags
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` → ``bf16`` where the hardware has native bf16, else ``fp32``."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``count`` (0: left as it is), restored on exit."""
+    previous = torch.get_num_threads()
+    if count > 0:
+        torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM while installed; the learner checks it between env steps.
+
+    ``with StopFlag() as stop:`` installs the handlers for the block and restores the
+    previous ones after it.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+
+    def install(self) -> StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def uninstall(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def __enter__(self) -> StopFlag:
+        return self.install()
+
+    def __exit__(self, *exc: object) -> None:
+        self.uninstall()
