@@ -170,9 +170,11 @@ def total_steps(preset: str) -> str:
     return f"{cfg.num_iterations * cfg.batch_size:,}"
 
 
-def test_report_numbers_equal_those_computed_from_episodes(atari_dir, tmp_path):
+def test_report_numbers_equal_those_computed_from_episodes(atari_dir, tmp_path, monkeypatch):
     root, scores = atari_dir
     atari_total = total_steps("atari-nondecay")
+    # The plots are drawn without pyplot (which would choose a backend for the process).
+    monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
     report = write_report(root, paper="table2", out=tmp_path / "out")
     rows = {(r["env"], r["preset"]): r for r in read_csv(tmp_path / "out" / "report.csv")}
     assert set(rows) == {(e, p) for p, e in scores} | {("Pong", "atari-decay")}
@@ -213,8 +215,6 @@ def test_report_numbers_equal_those_computed_from_episodes(atari_dir, tmp_path):
     assert f"PPO model-based > PPO on {model_based} of 49 (Table 2)" in md
     for png in ("curves_Seaquest.png", "curves_Pong.png", "relative_improvement.png"):
         assert (tmp_path / "out" / "plots" / png).read_bytes()[:8] == PNG
-    # The plots are drawn without pyplot: the report chooses no backend for the process.
-    assert "matplotlib.pyplot" not in sys.modules
 
 
 def test_paper_columns_equal_the_shipped_tables(atari_dir, tmp_path):

@@ -64,7 +64,7 @@ def run(
     total_timesteps: int | None = typer.Option(
         None, "--total-timesteps", help="Agent steps over all envs."
     ),
-    device: str | None = typer.Option(None, "--device", help="auto, cpu or cuda."),
+    device: str | None = typer.Option(None, "--device", help="auto, cpu, cuda or cuda:N."),
     track: bool = typer.Option(False, "--track", help="Log to Weights & Biases."),
     resume: Path | None = typer.Option(
         None, "--resume", help="Continue the run in this directory (its own config)."
@@ -128,7 +128,7 @@ def eval_command(
     ),
     video: Path | None = typer.Option(None, "--video", help="Write the first game as .mp4/.gif."),
     json_path: Path | None = typer.Option(None, "--json", help="Write the results as JSON."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
 ) -> None:
     """Play whole games with a checkpoint's policy; report raw game scores."""
     from rich.console import Console

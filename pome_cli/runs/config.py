@@ -185,8 +185,9 @@ class Config:
     """Frame networks: channels-last memory layout (same math, faster CPU convolutions)."""
     compile: str = "none"
     """torch.compile of the rollout's policy forward and the update's forward and loss:
-    'none' (eager), 'default' (inductor; compiles for a minute or more at the start) or
-    'reduce-overhead' (inductor with CUDA graphs; CUDA only)."""
+    'none' (eager), 'default' (inductor; about 35 s of compilation at the start on 2 CPU
+    cores, no faster than eager there) or 'reduce-overhead' (inductor with CUDA graphs; CUDA
+    only)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     pome: PomeConfig = field(default_factory=PomeConfig)
