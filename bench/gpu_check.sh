@@ -4,6 +4,7 @@
 #
 #   bash bench/gpu_check.sh            # results under $OUT, or bench/gpu_check_out/
 #   STAGES="tests cli throughput" bash bench/gpu_check.sh     # a subset, in this order
+#   ROOFLINE=1 bash bench/gpu_check.sh  # throughput.py's per-phase kernel roofline too
 #
 # Stages (each under its own time limit, each writing its log under the results folder;
 # a failing stage is reported and the next one runs):
@@ -22,6 +23,8 @@ cd "$(dirname "$0")/.."
 RESULTS="${OUT:-bench/gpu_check_out}"
 mkdir -p "$RESULTS"
 STAGES="${STAGES:-setup tests cli throughput}"
+# ROOFLINE=1: bench/throughput.py also times each phase's kernels alone (off: minutes more).
+ROOFLINE_FLAG=$([ "${ROOFLINE:-0}" = 1 ] && echo "" || echo "--no-roofline")
 PY="${PYTHON:-python}"
 STATUS="$RESULTS/status.txt"
 : > "$STATUS"
@@ -72,10 +75,11 @@ if torch.cuda.is_available() else '')" | tee "$RESULTS/torch.txt"
       ;;
     throughput)
       stage throughput-eager 330 $PY bench/throughput.py --device cuda --suites atari \
-        --presets atari-ppo,atari-nondecay --repeats 2 --iterations 5 --warmup 1 \
+        --presets atari-ppo,atari-nondecay --repeats 2 --iterations 5 --warmup 1 $ROOFLINE_FLAG \
         --json "$RESULTS/throughput_cuda.json" --markdown "$RESULTS/throughput_cuda.md"
       stage throughput-compiled 300 $PY bench/throughput.py --device cuda --suites atari \
         --presets atari-ppo,atari-nondecay --repeats 1 --iterations 5 --warmup 2 --no-sb3 \
+        --no-roofline \
         --override compile=reduce-overhead \
         --json "$RESULTS/throughput_cuda_compiled.json" \
         --markdown "$RESULTS/throughput_cuda_compiled.md"

@@ -20,8 +20,8 @@ def test_throughput_smoke(tmp_path: Path):
     out, md = tmp_path / "bench.json", tmp_path / "bench.md"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
-         "atari,cartpole", "--no-sb3", "--json", str(out), "--markdown", str(md)],
-        capture_output=True, text=True, timeout=600)
+         "atari,cartpole", "--no-sb3", "--no-roofline", "--json", str(out), "--markdown",
+         str(md)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     report = json.loads(out.read_text())
     assert {"cpu", "cores", "torch", "torch_threads", "device"} <= set(report["machine"])
@@ -57,6 +57,19 @@ def test_throughput_smoke(tmp_path: Path):
     text = md.read_text()
     assert "| atari-nondecay |" in text and report["machine"]["cpu"] in text
     assert "Ratios of the medians:" in text and "Median of the per-repeat ratios:" in text
+
+
+def test_throughput_roofline_smoke(tmp_path: Path):
+    """The per-phase multiply-adds and kernel rates, on CartPole's small networks."""
+    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
+         "cartpole", "--presets", "cartpole-pome", "--no-sb3", "--json", str(out),
+         "--markdown", str(md)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    suite = json.loads(out.read_text())["suites"][0]
+    assert "roofline" in suite["rows"]["cartpole-pome"], suite["rows"]["cartpole-pome"].keys()
+    assert "multiply-adds per phase" in md.read_text()
 
 
 def test_wrapper_overhead_smoke(tmp_path: Path):

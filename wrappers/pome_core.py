@@ -48,9 +48,10 @@ AUTOCAST_DTYPES = (None, torch.bfloat16, torch.float16)
 
 MODEL_CHUNK = 256
 """Largest chunk of a rollout a model with ``predict_with_errors`` evaluates at once (and the
-critic values): 256 Atari stacks are 29 MB as float32, under the size (32 MB) above which
-glibc's ``malloc`` maps fresh, zero-filled pages for every allocation, so the chunk's
-tensors reuse memory instead of page-faulting it in anew (see docs/results/profile/)."""
+critic values): 256 Atari stacks are 29 MB as float32. With chunks of 1,024 the critic's
+intermediate tensors are 4 times larger, and a fresh tensor of that size is page-faulted in
+anew on every allocation: the advantage phase took 1.08–1.14 × as long (1 and 2 threads,
+``bench/model_speed_changes.py``, docs/results/profile/)."""
 
 
 # ------------------------------------------------------------------------ argument checks
