@@ -73,6 +73,10 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
     from pome_cli.runs.run_logger import RunLogger
 
     cfg = config_mod.resolve(preset, overrides, {"env.id": env, "device": device})
+    if cfg.torch_threads > 0:  # what `pome run` does before it builds its Trainer
+        import torch
+
+        torch.set_num_threads(cfg.torch_threads)
     trainer = Trainer(cfg)
     rows: list[dict[str, Any]] = []
     # The last rollout and PPO-update arguments (references, not copies: no cost in the loop).
