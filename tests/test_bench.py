@@ -82,6 +82,7 @@ def test_wrapper_overhead_smoke(tmp_path: Path):
     assert out.stat().st_size > 0
 
 
+@pytest.mark.slow  # a probe of a rejected option (README, Performance)
 def test_env_overlap_smoke():
     proc = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "env_overlap.py"), "--steps", "2", "--repeats", "1"],

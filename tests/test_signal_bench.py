@@ -33,6 +33,7 @@ def run_script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_value_precision_smoke(breakout_checkpoint: Path, tmp_path: Path) -> None:
     out = tmp_path / "values.json"
     proc = run_script("value_precision.py", str(breakout_checkpoint), "--warmup", "1",
@@ -50,6 +51,7 @@ def test_value_precision_smoke(breakout_checkpoint: Path, tmp_path: Path) -> Non
     assert rows["bf16 all layers, model bf16"]["mean_abs_dV"] > 0
 
 
+@pytest.mark.slow
 def test_model_signal_smoke(breakout_checkpoint: Path, tmp_path: Path) -> None:
     out = tmp_path / "signal.json"
     proc = run_script("model_signal.py", str(breakout_checkpoint), "--train-transitions", "64",
