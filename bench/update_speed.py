@@ -127,19 +127,7 @@ def act_before(trainer: Any, next_obs: Any, step: int, buffers: Any) -> Any:
 
 def act_after(trainer: Any, next_obs: Any, step: int, buffers: Any) -> Any:
     """``Trainer._act`` without the wrapper's ``provide_values`` (its tensor work only)."""
-    import torch
-
-    from pome_cli.learning.sampling import sample_actions
-
-    obs = trainer.transfer.upload(next_obs, buffers.obs[step])
-    with torch.inference_mode(), trainer.autocast():
-        logits, value = trainer.policy(obs)
-        logits = logits.float()
-        action, logprob = sample_actions(logits, trainer.action_generator)
-    buffers.actions[step] = action
-    buffers.logprobs[step] = logprob
-    buffers.logits[step] = logits
-    return trainer.transfer.download(action, value)[0]
+    return trainer._sample(next_obs, step, buffers)[0]
 
 
 # ----------------------------------------------------------------------------- harness

@@ -385,7 +385,16 @@ class Trainer:
 
     def _act(self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers) -> np.ndarray:
         """Samples the policy at ``next_obs`` into step ``step`` of ``buffers``, hands its
-        values ``V(s)`` to the wrapper, and returns the actions for the envs.
+        values ``V(s)`` to the wrapper, and returns the actions for the envs."""
+        actions, values = self._sample(next_obs, step, buffers)
+        self.envs.provide_values(values)
+        return actions
+
+    def _sample(
+        self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's actions and values ``V(s)`` at ``next_obs``, on the host; step ``step``
+        of ``buffers`` filled.
 
         The observations are copied once, into the rollout buffer (in its layout), and the
         policy reads them there; actions and values come back to the host in one wait.
@@ -399,9 +408,7 @@ class Trainer:
         buffers.actions[step] = action
         buffers.logprobs[step] = logprob
         buffers.logits[step] = logits
-        actions, values = self.transfer.download(action, value)
-        self.envs.provide_values(values)
-        return actions
+        return self.transfer.download(action, value)
 
     def _mark_cudagraph_step(self) -> None:
         """Under ``compile=reduce-overhead``: the outputs of the previous call of a compiled
