@@ -10,7 +10,7 @@ iteration, ratios, peak RSS (and CUDA max allocated on GPU), and the machine.
     python bench/throughput.py --device cuda --json bench.json --markdown bench.md
     python bench/throughput.py --smoke                # seconds: checks the plumbing only
 
-SB3 runs only with the ``bench`` extra installed (``pip install "pome-rl[bench]"``); only its
+SB3 runs only with the ``bench`` extra installed (``pip install -e ".[bench]"``); only its
 wall time is compared, with rl-zoo3's Atari settings on the same game and step count.
 """
 

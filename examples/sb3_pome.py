@@ -13,7 +13,7 @@ and ``PATH.pome.pt``), and prints one summary line::
 
     final: env=cartpole target=pome timesteps=N episodes=E mean_last_20=R
 
-Needs ``pip install "pome-rl[sb3]"``.
+Needs ``pip install -e ".[sb3]"``.
 """
 
 from __future__ import annotations

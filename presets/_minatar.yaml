@@ -1,4 +1,4 @@
-# The MinAtar protocol of the minatar-* presets (pip install "pome-rl[minatar]"): a base
+# The MinAtar protocol of the minatar-* presets (pip install -e ".[minatar]"): a base
 # they build on (`base: _minatar`), not a preset to run. The CPU-scale stand-in for Atari.
 #
 # MinAtar's five games are 10x10xC boolean grids; the network is the small CNN of

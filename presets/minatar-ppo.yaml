@@ -1,4 +1,4 @@
-# PPO on MinAtar (pip install "pome-rl[minatar]"): the CPU-scale stand-in for Atari.
+# PPO on MinAtar (pip install -e ".[minatar]"): the CPU-scale stand-in for Atari.
 base: _minatar
 description: "PPO on MinAtar (CPU-scale stand-in for the Atari table)"
 pome:

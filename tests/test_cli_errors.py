@@ -80,7 +80,7 @@ def test_missing_checkpoint(pome, tmp_path: Path):
 def test_corrupt_checkpoint(pome, tmp_path: Path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"this is not a checkpoint at all")
-    assert_clean_error(pome("eval", str(bad)), "corrupt or truncated")
+    assert_clean_error(pome("eval", str(bad)), "is not a pome checkpoint (not a PyTorch")
 
 
 def test_foreign_checkpoint(pome, tmp_path: Path):

@@ -23,6 +23,7 @@ PUBLISHED_COLUMNS = (
     "pome/model_loss", "pome/reward_model_loss", "pome/model_train_loss",
     "time/rollout_s", "time/env_s", "time/policy_s", "time/advantages_s",
     "time/model_train_s", "time/update_s",
+    "charts/forced_share",
 )
 """The header of metrics.csv that users' plots read: the names and their order are fixed."""
 

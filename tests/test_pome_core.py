@@ -240,7 +240,7 @@ def test_compute_pome_on_the_recorded_rollout_is_the_wrappers_info(
         np.testing.assert_array_equal(rollout.actions.numpy(), d["actions"])
         np.testing.assert_array_equal(rollout.rewards.numpy(), d["rewards"])
         np.testing.assert_array_equal(rollout.next_obs.numpy(), d["next"])
-        np.testing.assert_array_equal(rollout.valid.numpy(), info["valid"])
+        np.testing.assert_array_equal(rollout.decisions.numpy(), info["valid"])
         assert rollout.next_values is not None
         # compute_pome on it, with the model as it was, is the wrapper's info.
         result = compute_pome(rollout, **kwargs(model, target))

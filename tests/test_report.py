@@ -266,7 +266,7 @@ def test_without_matplotlib_the_report_skips_the_plots(atari_dir, tmp_path, monk
     monkeypatch.setitem(sys.modules, "matplotlib.figure", None)
     code, _, err = pome_in_process("report", str(root), "--out", str(tmp_path / "o"))
     assert code == 0, err
-    assert 'matplotlib is not installed' in err and 'pip install "pome-rl[sweep]"' in err
+    assert 'matplotlib is not installed' in err and 'pip install -e ".[sweep]"' in err
     assert (tmp_path / "o" / "report.md").is_file() and (tmp_path / "o" / "report.csv").is_file()
     assert not (tmp_path / "o" / "plots").exists()
 

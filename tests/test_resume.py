@@ -120,10 +120,10 @@ def test_truncated_checkpoint_is_reported_not_loaded(pome, tmp_path: Path):
     latest.write_bytes(data[: len(data) // 2])
     proc = pome("run", "--resume", str(run_dir))
     assert proc.returncode == 2
-    assert "corrupt or truncated" in proc.stderr and "Traceback" not in proc.stderr
+    assert "is truncated at" in proc.stderr and "Traceback" not in proc.stderr
     assert latest.read_bytes() == data[: len(data) // 2], "a bad checkpoint is left as it was"
     proc = pome("eval", str(latest))
-    assert proc.returncode == 2 and "corrupt or truncated" in proc.stderr
+    assert proc.returncode == 2 and "is truncated at" in proc.stderr
 
 
 def test_same_seed_same_metrics(pome, tmp_path: Path):

@@ -141,7 +141,7 @@ def test_import_without_sb3_names_the_extra() -> None:
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 0, proc.stderr
-    assert 'IMPORT-ERROR: wrappers.sb3 needs stable-baselines3: pip install "pome-rl[sb3]"' in (
+    assert 'IMPORT-ERROR: wrappers.sb3 needs stable-baselines3: pip install -e ".[sb3]"' in (
         proc.stdout
     )
 

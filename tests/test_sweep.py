@@ -356,7 +356,7 @@ def test_without_ray_sweep_says_how_to_install_it(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)
     code, _, err = pome_in_process("sweep", *TINY, "--out", str(tmp_path / "x"))
     assert code == 2
-    assert 'pip install "pome-rl[sweep]"' in err
+    assert 'pip install -e ".[sweep]"' in err
     assert not (tmp_path / "x").exists()
 
 

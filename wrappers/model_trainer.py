@@ -119,7 +119,9 @@ class DynamicsModelTrainer:
                 group["lr"] = self._lr
 
     def fit(self, rollout: Rollout) -> float:
-        """Trains the model on the rollout's valid transitions; returns the mean loss.
+        """Trains the model on the rollout's valid transitions (``Rollout.decisions``: steps the env
+        forced are left out, their recorded action is not the executed one); returns the mean
+        loss.
 
         ``epochs`` passes, each over the valid transitions shuffled and split into
         ``minibatches`` minibatches, one Adam step each. NaN (and no RNG draw) when
@@ -130,7 +132,7 @@ class DynamicsModelTrainer:
         rollout.check()
         k, n = rollout.num_steps, rollout.num_envs
         obs_shape = rollout.obs.shape[2:]
-        valid = rollout.valid.reshape(-1).bool()
+        valid = rollout.decisions.reshape(-1)
         if not bool(valid.any()):
             return float("nan")
         obs = rollout.obs.reshape(k * n, *obs_shape)

@@ -106,10 +106,14 @@ class Rollout:
     next_obs[t, i])``. ``next_obs`` is the true ``s_{t+1}``: the final observation of an
     episode where step ``t`` ended one (not the reset observation that follows it).
     ``terminated`` removes the bootstrap ``γ V(s_{t+1})``; ``truncated`` keeps it; both cut
-    the advantage sum. ``valid = False`` marks a step that is no transition of the agent (the
-    reset step of ``NEXT_STEP`` autoreset, or a step whose action the env replaced): its
-    advantage is zero and it is left out of the median and of model training; its other
-    entries must still be finite numbers.
+    the advantage sum. ``valid = False`` marks a step that is no transition at all (the
+    reset step of ``NEXT_STEP`` autoreset): its advantage is zero, it is left out of the
+    median and of model training, and it cuts the advantage sum; its other entries must still
+    be finite numbers. ``forced = True`` marks a step whose action the env chose in place of
+    the agent's (``info["forced_action"]``): no decision of the agent, but a step of the
+    environment after the last decision, whose reward and discount belong to that decision
+    (a semi-MDP step, :mod:`wrappers.pome_math`); it gets no advantage and is left out of the
+    median and of model training (its recorded action is not the executed one).
 
     Attributes:
         obs: ``(k, n, *obs_shape)``, the env's dtype (uint8 frames stay uint8).
@@ -123,6 +127,7 @@ class Rollout:
         next_values: ``(k, n)`` float32 ``V(s_{t+1})`` if the caller has it (entries of
             terminated steps are ignored); ``None``: :func:`compute_pome` evaluates
             ``value_fn`` on ``next_obs``.
+        forced: ``(k, n)`` bool, or ``None``: no step was forced.
     """
 
     obs: torch.Tensor
@@ -134,6 +139,13 @@ class Rollout:
     valid: torch.Tensor
     values: torch.Tensor
     next_values: torch.Tensor | None = None
+    forced: torch.Tensor | None = None
+
+    @property
+    def decisions(self) -> torch.Tensor:
+        """``(k, n)`` bool: the agent's decisions, ``valid`` and not ``forced``."""
+        valid = self.valid.bool()
+        return valid if self.forced is None else valid & ~self.forced.bool()
 
     @property
     def num_steps(self) -> int:
@@ -151,8 +163,8 @@ class Rollout:
             raise ValueError(f"rewards must be (k, n), got shape {tuple(self.rewards.shape)}")
         k, n = self.rewards.shape
         step_fields = ["terminated", "truncated", "valid", "values"]
-        if self.next_values is not None:
-            step_fields.append("next_values")
+        step_fields += [name for name in ("next_values", "forced")
+                        if getattr(self, name) is not None]
         for name in step_fields:
             shape = tuple(getattr(self, name).shape)
             if shape != (k, n):
@@ -189,7 +201,9 @@ class PomeResult:
         model_based_targets: ``Q_b`` (NaN without a model).
         discrepancies: ``ε_t = |Q_b − Q_f|`` (NaN without a model).
         bonuses: ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (zero unless the target is ``"pome"``).
-        valid: bool; every quantity above is zero (or NaN) where it is ``False``.
+        valid: bool, the agent's decisions (``Rollout.decisions``): the samples of the PPO
+            loss; every quantity above is zero (or NaN) where it is ``False``.
+        forced: bool, the steps the env forced (``Rollout.forced``; all ``False`` if none).
         discrepancy_median: ``ε̄`` (NaN unless the target is ``"pome"``).
         alpha: ``α``.
         model_loss: ``L_T`` of the model on this rollout's valid transitions (NaN: no model).
@@ -210,6 +224,7 @@ class PomeResult:
     discrepancies: torch.Tensor
     bonuses: torch.Tensor
     valid: torch.Tensor
+    forced: torch.Tensor
     discrepancy_median: float
     alpha: float
     model_loss: float
@@ -224,7 +239,7 @@ class PomeResult:
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
-            if f.name == "valid":
+            if f.name in ("valid", "forced"):
                 out[f.name] = value.detach().to("cpu", torch.bool).numpy()
             elif isinstance(value, torch.Tensor):
                 out[f.name] = value.detach().to("cpu", torch.float32).numpy()
@@ -351,6 +366,9 @@ def compute_pome(
     * ``δ^POME_t = δ_t + α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``,
     * ``Â_t = Σ_j (γλ)^j δ^POME_{t+j}`` within each episode, ``returns = Â_t + V(s_t)``.
 
+    Steps the env forced (``rollout.forced``) are folded into the decision before them: see
+    :mod:`wrappers.pome_math` for the targets and the recursion over such semi-MDP steps.
+
     ``target="model_free"`` sums ``δ`` (standard GAE), ``"model_based"`` sums
     ``δ̃ = Q_b − V(s_t)`` (the paper's model-based PPO). With ``dynamics_model=None``
     (allowed only for ``"model_free"``) the model's quantities are NaN; given a model, a
@@ -465,8 +483,16 @@ def _compute(
     rewards = rollout.rewards.to(dev, torch.float32)
     terminated = rollout.terminated.to(dev, torch.bool)
     truncated = rollout.truncated.to(dev, torch.bool)
-    valid = rollout.valid.to(dev, torch.bool).clone()
+    transitions = rollout.valid.to(dev, torch.bool)
+    valid = rollout.decisions.to(dev, torch.bool).clone()
     validf = valid.float()
+    forced = (
+        torch.zeros_like(valid)
+        if rollout.forced is None
+        else rollout.forced.to(dev, torch.bool) & transitions
+    )
+    episode_continues = ~(terminated | truncated)
+    passes_on = pome_math.forced_step_chain(forced, transitions, episode_continues)
 
     # V(s_{t+1}) of the true next state; a terminal state has none.
     if rollout.next_values is None:
@@ -477,7 +503,9 @@ def _compute(
         next_values = rollout.next_values.to(dev, torch.float32)
     next_values = next_values.masked_fill(terminated, 0.0)
 
-    q_f = pome_math.model_free_target(rewards, next_values, terminated, gamma)
+    q_f, forced_continuation = pome_math.through_forced_steps(
+        rewards, next_values, terminated, passes_on, gamma
+    )
     td_errors = pome_math.td_error(q_f, values) * validf
     nan = torch.full_like(values, float("nan"))
     q_b, discrepancies = nan, nan
@@ -498,7 +526,11 @@ def _compute(
             obs_scale=obs_scale,
         )
         q_b = pome_math.model_based_target(
-            pred_rewards.reshape(k, n), pred_values.reshape(k, n), terminated, gamma
+            pred_rewards.reshape(k, n),
+            pred_values.reshape(k, n),
+            terminated,
+            gamma,
+            forced_continuation,
         )
         discrepancies = pome_math.discrepancy(q_b, q_f) * validf
         if bool(flat_valid.any()):
@@ -516,9 +548,9 @@ def _compute(
         deltas = td_errors
     deltas = deltas * validf
 
-    episode_continues = ~(terminated | truncated)
     advantages = pome_math.generalized_advantages(
-        deltas, episode_continues, valid, gamma, gae_lambda
+        deltas, episode_continues, transitions, gamma, gae_lambda,
+        forced if rollout.forced is not None else None,
     )
     returns = pome_math.value_targets(advantages, values)
     return PomeResult(
@@ -532,6 +564,7 @@ def _compute(
         discrepancies=discrepancies,
         bonuses=bonuses,
         valid=valid,
+        forced=forced,
         discrepancy_median=float(median),
         alpha=alpha,
         model_loss=model_loss,

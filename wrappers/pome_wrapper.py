@@ -39,7 +39,10 @@ __all__ = ["FORCED_ACTION_KEY", "TARGETS", "PomeVectorWrapper"]
 FORCED_ACTION_KEY = "forced_action"
 """Info key of a per-env bool array an env may return: ``True`` where this step executed an
 action of the env's own in place of the agent's (FIRE after a lost life, as ppo2's
-``FireResetEnv`` does). Such a step is no transition of the agent: ``valid = False``."""
+``FireResetEnv`` does). Such a step is no decision of the agent (``Rollout.forced``): its
+reward and discount belong to the decision before it in the same episode, it gets no
+advantage, and the PPO loss and the model's training leave it out (``valid = False`` in the
+result)."""
 
 
 class _TrainerSetting:
@@ -89,7 +92,8 @@ class PomeVectorWrapper(VectorWrapper):
     (:meth:`~wrappers.pome_core.PomeResult.as_info`): a dict
     of ``(num_steps, num_envs)`` float32 arrays ``advantages``, ``returns``, ``values``,
     ``td_errors`` (δ), ``pome_td_errors`` (δ^POME), ``model_free_targets`` (Q_f),
-    ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``bonuses``, ``valid`` (bool), and
+    ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``bonuses``, ``valid`` (bool: the
+    agent's decisions, the samples of the PPO loss), ``forced`` (bool), and
     the scalars ``discrepancy_median`` (ε̄), ``alpha``, ``model_loss`` (L_T of the model that
     made the bonuses, on this rollout, before training on it), ``reward_model_loss`` (L_r,
     likewise), ``model_train_loss`` (the mean training loss of this rollout's update), and
@@ -105,9 +109,12 @@ class PomeVectorWrapper(VectorWrapper):
     array with its ``_final_obs`` mask or as a dense array such as ale-py's
     ``AtariVectorEnv`` returns); both cut the advantage sum. Under ``NEXT_STEP`` autoreset the
     step after an episode end is the reset, not a transition: it is ``valid = False``, its
-    advantage is zero, and it is left out of the median and of model training. So is a step
-    whose ``info["forced_action"]`` is ``True`` for an env (the env ignored the agent's action
-    and took one of its own, e.g. FIRE after a lost life). ``DISABLED`` autoreset is refused.
+    advantage is zero, and it is left out of the median and of model training. A step whose
+    ``info["forced_action"]`` is ``True`` for an env (the env ignored the agent's action and
+    took one of its own, e.g. FIRE after a lost life) is no decision either: it is ``valid =
+    False`` and ``forced = True`` in the result, but its reward and discount are folded into
+    the decision before it in the same episode, and the advantage recursion passes through it
+    (a semi-MDP step; :mod:`wrappers.pome_math`). ``DISABLED`` autoreset is refused.
 
     ``target="model_free"`` gives standard GAE (no model is built); ``target="model_based"``
     gives the paper's model-based PPO, GAE over ``δ̃_t = Q_b − V(s_t)``. Quantities a target
@@ -368,6 +375,20 @@ class PomeVectorWrapper(VectorWrapper):
         self._final_obs.clear()
         return obs, info
 
+    def continue_from(self, obs: Any) -> None:
+        """Starts a new rollout from the observations ``obs`` instead of a reset: for a
+        learner that restored the wrapped envs' state itself (a resumed run continuing its
+        games in progress). Needs ``SAME_STEP`` autoreset (under ``NEXT_STEP`` the wrapper
+        would not know which envs ended an episode on the last step)."""
+        if self.autoreset_mode != AutoresetMode.SAME_STEP:
+            raise ValueError("continue_from needs a SAME_STEP autoreset env")
+        self._t = 0
+        self._started = True
+        self._obs[0] = obs
+        self._prev_done[:] = False
+        self._provided[:] = False
+        self._final_obs.clear()
+
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         """Steps the envs; on the last step of a rollout, adds ``info[info_key]``.
 
@@ -394,7 +415,9 @@ class PomeVectorWrapper(VectorWrapper):
             if dones.any():
                 self._record_final_obs(t, dones, info)
         if FORCED_ACTION_KEY in info:
-            self._valid[t] &= ~np.asarray(info[FORCED_ACTION_KEY], dtype=bool)
+            self._forced[t] = np.asarray(info[FORCED_ACTION_KEY], dtype=bool)
+        else:
+            self._forced[t] = False
         self._obs[t + 1] = obs
         self._prev_done[:] = dones
         self._t = t + 1
@@ -426,6 +449,7 @@ class PomeVectorWrapper(VectorWrapper):
         self._terminated = np.zeros((k, n), dtype=bool)
         self._truncated = np.zeros((k, n), dtype=bool)
         self._valid = np.ones((k, n), dtype=bool)
+        self._forced = np.zeros((k, n), dtype=bool)
         self._prev_done = np.zeros(n, dtype=bool)
         self._provided_values = np.zeros((k, n), dtype=np.float32)
         self._provided = np.zeros(k, dtype=bool)
@@ -509,6 +533,7 @@ class PomeVectorWrapper(VectorWrapper):
             valid=torch.from_numpy(self._valid).to(dev),
             values=values_all[:k],
             next_values=next_values,
+            forced=torch.from_numpy(self._forced).to(dev),
         )
 
     def _train_model(self, rollout: Rollout) -> float:

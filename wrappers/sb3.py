@@ -41,7 +41,7 @@ non-``Box`` observations, ``VecNormalize`` with ``norm_obs=True`` (the dynamics 
 chase a moving normalisation; ``norm_reward`` alone is fine), and spaces the default dynamics
 model cannot handle (pass ``dynamics_model=`` then).
 
-Needs ``stable-baselines3`` (``pip install "pome-rl[sb3]"``); ``import wrappers`` does not.
+Needs ``stable-baselines3`` (``pip install -e ".[sb3]"``); ``import wrappers`` does not.
 """
 
 from __future__ import annotations
@@ -60,8 +60,11 @@ from torch import nn
 from wrappers.dynamics_models import build_dynamics_model, observation_scale
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.pome_core import TARGETS, PomeResult, Rollout, compute_pome
+from wrappers.pome_wrapper import FORCED_ACTION_KEY
 
-_EXTRA_HINT = 'wrappers.sb3 needs stable-baselines3: pip install "pome-rl[sb3]"'
+_EXTRA_HINT = (
+    'wrappers.sb3 needs stable-baselines3: pip install -e ".[sb3]" (in the pome checkout)'
+)
 
 try:
     from stable_baselines3.common.buffers import RolloutBuffer
@@ -283,6 +286,7 @@ class PomeCallback(BaseCallback):
         self._rewards = np.zeros((k, n), dtype=np.float32)
         self._terminated = np.zeros((k, n), dtype=bool)
         self._truncated = np.zeros((k, n), dtype=bool)
+        self._forced = np.zeros((k, n), dtype=bool)
         self._final_obs: dict[tuple[int, int], np.ndarray] = {}
         self._t = 0
 
@@ -300,6 +304,10 @@ class PomeCallback(BaseCallback):
         self._actions[t] = actions
         self._rewards[t] = np.asarray(loc["rewards"], dtype=np.float32)  # a copy: raw rewards
         self._obs[t + 1] = loc["new_obs"]
+        # A step an env forced (its info's ``forced_action``) is folded into the decision
+        # before it; SB3's loss has no mask, so its slot keeps advantage 0 and return V(s).
+        for i, info in enumerate(loc.get("infos") or ()):
+            self._forced[t, i] = bool(info.get(FORCED_ACTION_KEY, False))
         dones = np.asarray(loc["dones"], dtype=bool)
         if dones.any():
             infos = loc["infos"]
@@ -500,6 +508,7 @@ class PomeCallback(BaseCallback):
             valid=torch.ones((k, n), dtype=torch.bool, device=device),
             values=dev(values),
             next_values=dev(next_values),
+            forced=dev(self._forced),
         )
 
     def _values_np(self, obs: np.ndarray) -> np.ndarray:

@@ -6,6 +6,7 @@ printed as one line on stderr with exit code 2.
 
 from __future__ import annotations
 
+import inspect
 import json
 import signal
 import sys
@@ -18,11 +19,15 @@ from pome_cli import __version__
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.errors import UserError
 
+HELP_WIDTH = 100
+"""The widest ``--help`` gets (click's default is 80), on a terminal at least this wide."""
+
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     rich_markup_mode=None,
     pretty_exceptions_enable=False,
+    context_settings={"max_content_width": HELP_WIDTH},
     help="POME: PPO with model-based explorations (Pan et al., AAAI 2019).",
 )
 presets_app = typer.Typer(
@@ -126,22 +131,34 @@ def eval_command(
     deterministic: bool = typer.Option(
         False, "--deterministic/--stochastic", help="Greedy actions, or sample the policy."
     ),
-    video: Path | None = typer.Option(None, "--video", help="Write the first game as .mp4/.gif."),
+    video: Path | None = typer.Option(
+        None, "--video", help="Write one game (env 0's first) as .mp4/.gif; it says which."
+    ),
     json_path: Path | None = typer.Option(None, "--json", help="Write the results as JSON."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or cuda:N."),
 ) -> None:
-    """Play whole games with a checkpoint's policy; report raw game scores."""
+    """Play whole games with a checkpoint's policy; report raw game scores.
+
+    A line per finished game goes to stderr as the games end; the table (and the video's line)
+    to stdout.
+    """
     from rich.console import Console
     from rich.table import Table
 
-    from pome_cli.learning.evaluate import evaluate_checkpoint, write_video
+    from pome_cli.learning.evaluate import FinishedGame, evaluate_checkpoint, write_video
     from pome_cli.runs.checkpoint import atomic_write_text
-    from pome_cli.runs.formatting import number
+    from pome_cli.runs.formatting import duration, number
     from pome_cli.runs.runtime import resolve_device
 
     if video is not None and video.suffix.lower() not in (".mp4", ".gif"):
         raise UserError(f"--video must end in .mp4 or .gif, got {video.name}")
     frames: list | None = [] if video is not None else None
+
+    def report_game(game: FinishedGame) -> None:
+        elapsed = f"{game.elapsed:.1f} s" if game.elapsed < 60 else duration(game.elapsed)
+        print(f"game {game.index + 1}/{game.episodes}: score {number(game.score, 1)}, "
+              f"{game.length:,} steps ({elapsed})", file=sys.stderr, flush=True)
+
     result = evaluate_checkpoint(
         checkpoint,
         episodes=episodes,
@@ -149,6 +166,7 @@ def eval_command(
         deterministic=deterministic,
         video_frames=frames,
         device=str(resolve_device(device)),
+        on_game=report_game,
     )
     d = result.as_dict()
     table = Table(title=f"{result.env} @ {result.global_step:,} steps "
@@ -159,11 +177,30 @@ def eval_command(
     table.add_row(str(d["episodes"]), f"{score['mean']} ± {score['std']}", score["min"],
                   score["max"], f"{d['mean_length']:,.1f}")
     Console().print(table)
-    if json_path is not None:
-        atomic_write_text(json_path, json.dumps({"checkpoint": str(checkpoint), **d}, indent=2))
+    payload: dict[str, Any] = {"checkpoint": str(checkpoint), **d}
+    failed: UserError | None = None
     if video is not None and frames is not None:
-        write_video(video, frames)
-        typer.echo(f"video of the first game: {video} ({len(frames)} frames)")
+        try:
+            write_video(video, frames)
+        except UserError as exc:
+            failed = exc  # the scores are still written to --json
+        else:
+            shown = result.video_game  # env 0's first game: not always the first to finish
+            payload["video"] = {
+                "path": str(video),
+                "game_index": shown,
+                "score": None if shown is None else d["scores"][shown],
+                "length": None if shown is None else d["lengths"][shown],
+                "frames": len(frames),
+            }
+            where = "" if shown is None else (
+                f"game {shown + 1} of {d['episodes']}, score {number(d['scores'][shown], 1)}, "
+            )
+            typer.echo(f"video: {video} ({where}{len(frames):,} frames)")
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(payload, indent=2))
+    if failed is not None:
+        raise failed
 
 
 @presets_app.callback()
@@ -184,10 +221,7 @@ def presets_show(
     """Print a preset (or config file) resolved over the schema."""
     cfg = config_mod.resolve(name)
     typer.echo(config_mod.to_yaml(cfg, docs=docs), nl=False)
-    typer.echo(
-        f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
-        f"num_iterations={cfg.num_iterations}"
-    )
+    typer.echo(config_mod.derived_line(cfg), nl=False)
 
 
 @config_app.command("diff")
@@ -212,7 +246,7 @@ def envs() -> None:
     typer.echo(f"Atari, the paper's {len(games)} games (ale-py AtariVectorEnv; ROM ids work too):")
     for game in games:
         typer.echo(f"  {game}")
-    typer.echo("MinAtar (pip install \"pome-rl[minatar]\"):")
+    typer.echo("MinAtar (pip install -e \".[minatar]\"):")
     for game in MINATAR_GAMES:
         typer.echo(f"  MinAtar/{game}-v1")
     typer.echo("Gymnasium, with Discrete actions and Box observations, e.g.:")
@@ -223,6 +257,33 @@ def envs() -> None:
 from pome_cli.cli.sweep_commands import register as _register_sweep  # noqa: E402
 
 _register_sweep(app)
+
+
+def _first_paragraph(text: str | None) -> str:
+    """The first paragraph of a help text, on one line."""
+    paragraphs = inspect.cleandoc(text or "").split("\n\n")
+    return " ".join(paragraphs[0].split())
+
+
+def _complete_short_helps(typer_app: typer.Typer) -> None:
+    """Gives every command and group of ``typer_app`` (and of its groups) the whole first
+    paragraph of its help as its short help, the line a ``--help`` lists it with: click
+    otherwise cuts that line to the width left beside the names, ending it with '...'."""
+    for command in typer_app.registered_commands:
+        if not isinstance(command.short_help, str):
+            text = command.help if isinstance(command.help, str) else None
+            command.short_help = _first_paragraph(text or inspect.getdoc(command.callback))
+    for group in typer_app.registered_groups:
+        sub = group.typer_instance
+        if sub is None:
+            continue
+        if not isinstance(sub.info.short_help, str):
+            text = sub.info.help if isinstance(sub.info.help, str) else None
+            sub.info.short_help = _first_paragraph(text or inspect.getdoc(sub.info.callback))
+        _complete_short_helps(sub)
+
+
+_complete_short_helps(app)
 
 
 def main(argv: list[str] | None = None) -> None:

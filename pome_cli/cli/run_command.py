@@ -48,11 +48,11 @@ def _start(cfg: Config, preset: str, *, run_dir: Path | None, dry_run: bool) -> 
     if dry_run:
         try:
             print(config_mod.to_yaml(cfg), end="")
-            print(
-                f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
-                f"num_iterations={cfg.num_iterations}"
-            )
+            print(config_mod.derived_line(cfg), end="")
             print(trainer.summary())
+            note = config_mod.rounding_note(cfg)
+            if note is not None:
+                print(note, file=sys.stderr)
         finally:
             trainer.close()
         return 0
@@ -64,6 +64,9 @@ def _start(cfg: Config, preset: str, *, run_dir: Path | None, dry_run: bool) -> 
     except BaseException:
         trainer.close()
         raise
+    note = config_mod.rounding_note(cfg)
+    if note is not None:
+        print(note, file=sys.stderr)
     return _train(trainer, path, run_name=path.name, resume_step=None)
 
 
@@ -101,10 +104,22 @@ def _resume(cfg: Config, path: Path, latest: Path, state: dict[str, Any] | None)
         first = str(exc).splitlines()[0]
         raise UserError(f"checkpoint {latest} does not fit its config: {first}") from None
     print(
-        f"resuming {path} at iteration {trainer.iteration}, step {trainer.global_step:,}",
+        f"resuming {path} at iteration {trainer.iteration}, step {trainer.global_step:,}: "
+        f"{resume_scope(trainer)}",
         file=sys.stderr,
     )
     return _train(trainer, path, run_name=path.name, resume_step=trainer.global_step)
+
+
+def resume_scope(trainer: Trainer) -> str:
+    """What a resume restores, and whether the games in progress continue (one clause)."""
+    restored = "agent, dynamics model, optimizers, schedules and RNGs restored"
+    if trainer.env_state is not None:
+        return f"{restored}; the games in progress continue"
+    return (
+        f"{restored}; the games in progress are lost ({trainer.spec.family} envs give no "
+        f"state to save): each of the {trainer.cfg.env.num_envs} envs starts a new game"
+    )
 
 
 def _train(trainer: Trainer, path: Path, *, run_name: str, resume_step: int | None) -> int:
@@ -121,7 +136,8 @@ def _train(trainer: Trainer, path: Path, *, run_name: str, resume_step: int | No
     try:
         print(trainer.summary(), file=sys.stderr)
         with TrainingProgress(total, trainer.global_step, title=trainer.spec.display) as bar:
-            result = trainer.train(path, logger, stop=stop, on_iteration=bar.update)
+            result = trainer.train(path, logger, stop=stop, on_iteration=bar.update,
+                                   recent_scores=logger.recent_scores())
     finally:
         stop.uninstall()
         logger.close()

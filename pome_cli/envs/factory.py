@@ -7,33 +7,48 @@
   :class:`~pome_cli.envs.env_wrappers.AtariLearningSignals` for life-loss terminals, FIRE after a
   lost life (``env.fire_on_life_loss``), clipped rewards and raw whole-game scores. Paper
   names (``Seaquest``, ``MontezumaRevenge``), ROM ids (``seaquest``) and Gymnasium ids
-  (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``) all work; the settings are ours, not
-  those of the registered id.
+  (``ALE/Seaquest-v5``, ``SeaquestNoFrameskip-v4``, ``Seaquest-v4``) all work; the settings
+  are ours, not those of the registered id, so they are one game, stored under one id.
 * MinAtar ids (``MinAtar/Breakout-v1``) need the ``minatar`` extra.
 * Any other Gymnasium id goes through ``gymnasium.make_vec`` with SAME_STEP autoreset.
+
+Every accepted spelling of a game has one canonical id (:func:`canonical_env_id`): the paper's
+name for an Atari game (``Seaquest``; ``CamelCase`` of the ROM id for a game outside the
+paper's tables), ``MinAtar/<Game>-v<N>`` for MinAtar, a Gymnasium id as given. The config
+stores it (``env.id`` in ``config.yaml`` and the checkpoints) and "did you mean"
+suggestions are in that form, one per game. Naming a game needs neither gymnasium nor torch
+(the config resolves ids with it); building one does.
 """
 
 from __future__ import annotations
 
-import csv
-import re
 from dataclasses import dataclass
-from functools import cache
-from importlib import resources
+from typing import TYPE_CHECKING
 
-import gymnasium as gym
-from gymnasium.vector import AutoresetMode, VectorEnv
-
-from pome_cli.envs.env_wrappers import AtariLearningSignals, EpisodeStatistics
-from pome_cli.runs.config import EnvConfig
+from pome_cli.runs.env_ids import (
+    MINATAR_GAMES,
+    atari_base,
+    atari_rom_id,
+    canonical_env_id,
+    display_atari,
+    is_minatar,
+    minatar_id,
+    paper_games,
+    rom_ids,
+)
 from pome_cli.runs.errors import UserError
-from pome_cli.runs.runtime import cpu_cores
 from pome_cli.runs.suggest import did_you_mean
+
+if TYPE_CHECKING:
+    from gymnasium.vector import VectorEnv
+
+    from pome_cli.runs.config import EnvConfig
 
 __all__ = [
     "GYM_EXAMPLES",
     "MINATAR_GAMES",
     "EnvSpec",
+    "canonical_env_id",
     "make_envs",
     "paper_games",
     "resolve_env",
@@ -42,8 +57,6 @@ __all__ = [
 GYM_EXAMPLES = ("CartPole-v1", "Acrobot-v1", "MountainCar-v0")
 """Gymnasium ids that ``pome envs`` lists as examples (any Discrete-action Box-obs id works)."""
 
-MINATAR_GAMES = ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")
-"""MinAtar's five games; their ids are ``MinAtar/<Game>-v1`` (minimal action sets)."""
 
 
 @dataclass(frozen=True)
@@ -57,83 +70,65 @@ class EnvSpec:
     display: str
     """A short name for run directories and tables."""
 
-
-@cache
-def paper_games() -> tuple[str, ...]:
-    """The 49 Atari games of the paper's tables, in the tables' order and spelling."""
-    text = resources.files("pome_cli").joinpath("paper_data/table1_ppo_vs_pome_decay.csv")
-    with text.open() as f:
-        return tuple(row["game"] for row in csv.DictReader(f))
-
-
-@cache
-def _rom_ids() -> frozenset[str]:
-    from ale_py import roms
-
-    return frozenset(roms.get_all_rom_ids())
-
-
-def _snake(name: str) -> str:
-    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
-
-
-def atari_rom_id(name: str) -> str | None:
-    """The ROM id of an Atari game name, or ``None``."""
-    base = name
-    if base.startswith("ALE/"):
-        base = base[4:]
-    base = re.sub(r"(NoFrameskip)?-v\d+$", "", base)
-    base = re.sub(r"Deterministic$", "", base)
-    ids = _rom_ids()
-    for candidate in (base, _snake(base), base.lower()):
-        if candidate in ids:
-            return candidate
-    squashed = {rom.replace("_", ""): rom for rom in ids}
-    return squashed.get(base.lower().replace("_", ""))
-
-
-def _display_atari(rom: str) -> str:
-    for game in paper_games():
-        if _snake(game) == rom:
-            return game
-    return "".join(part.capitalize() for part in rom.split("_"))
+    @property
+    def id(self) -> str:
+        """The canonical id: what ``env.id`` stores (the paper's name of an Atari game)."""
+        return self.display if self.family == "atari" else self.name
 
 
 def _ensure_minatar() -> None:
+    import gymnasium as gym
+
     try:
         import minatar.gym as minatar_gym
     except ImportError:
         raise UserError(
-            "MinAtar is not installed: pip install \"pome-rl[minatar]\""
+            "MinAtar is not installed: pip install -e \".[minatar]\" (in the pome checkout)"
         ) from None
     if "MinAtar/Breakout-v1" not in gym.registry:
         minatar_gym.register_envs()
 
 
+
+
+
 def resolve_env(name: str) -> EnvSpec:
     """Which family an env name belongs to; :class:`UserError` with suggestions if none."""
-    if name.startswith("MinAtar/") or name.lower().startswith("minatar/"):
-        game = name.split("/", 1)[1]
-        for known in MINATAR_GAMES:
-            for version in ("v0", "v1"):
-                if game.lower() in (known.lower(), f"{known}-{version}".lower()):
-                    _ensure_minatar()
-                    suffix = version if game.lower().endswith(version) else "v1"
-                    return EnvSpec("minatar", f"MinAtar/{known}-{suffix}", f"MinAtar-{known}")
+    import gymnasium as gym
+
+    if is_minatar(name):
+        minatar = minatar_id(name)
+        if minatar is not None:
+            _ensure_minatar()
+            return EnvSpec("minatar", minatar, "MinAtar-" + minatar.split("/")[1].split("-")[0])
         choices = [f"MinAtar/{g}-v1" for g in MINATAR_GAMES]
-        raise UserError(f"unknown MinAtar game '{name}'{did_you_mean(name, choices)}")
+        raise UserError(f"unknown MinAtar game '{name}'{_suggest(name, choices)}")
     rom = atari_rom_id(name)
     if rom is not None:
-        return EnvSpec("atari", rom, _display_atari(rom))
+        return EnvSpec("atari", rom, display_atari(rom))
     if name in gym.registry:
         return EnvSpec("gym", name, name.replace("/", "-"))
-    choices = list(paper_games()) + sorted(_rom_ids()) + [
-        f"MinAtar/{g}-v1" for g in MINATAR_GAMES
-    ] + [k for k in gym.registry if not k.startswith("ALE/")]
     raise UserError(
-        f"unknown environment '{name}'{did_you_mean(name, choices)}; "
+        f"unknown environment '{name}'{_suggest(name, _known_ids(list(gym.registry)))}; "
         "see 'pome envs' for the supported names"
     )
+
+
+def _known_ids(registered: list[str]) -> list[str]:
+    """Every canonical id, one per game: the Atari games (the paper's first), MinAtar's,
+    then the registered Gymnasium ids that are neither (ale-py registers ``Seaquest-v4``,
+    ``SeaquestNoFrameskip-v4``, ``ALE/Seaquest-v5``, ...: spellings of ``Seaquest``)."""
+    atari = list(paper_games())
+    atari += sorted({display_atari(rom) for rom in rom_ids()} - set(atari))
+    minatar = [f"MinAtar/{g}-v1" for g in MINATAR_GAMES]
+    gym_ids = [k for k in registered if not is_minatar(k) and atari_rom_id(k) is None]
+    return atari + minatar + gym_ids
+
+
+def _suggest(name: str, choices: list[str]) -> str:
+    """:func:`did_you_mean` over canonical ids, on the name as given, else on it without
+    Atari's decorations (``SeaquetsNoFrameskip-v4`` → ``Seaquest``)."""
+    return did_you_mean(name, choices) or did_you_mean(atari_base(name), choices)
 
 
 NOFRAMESKIP_V4_FRAME_CAP = 400_000
@@ -152,6 +147,13 @@ def episode_frame_cap(rom: str, configured: int | None) -> int:
 
 ATARI_SCREEN = (210, 160)
 """The emulator's screen, height × width."""
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may use (:func:`pome_cli.runs.runtime.cpu_cores`)."""
+    from pome_cli.runs.runtime import cpu_cores as cores
+
+    return cores()
 
 
 def atari_threads(env_cfg: EnvConfig) -> int:
@@ -173,6 +175,11 @@ def make_envs(
     the game, its seeding, no-ops, FIRE and life handling are the same, so a copy stepped
     with the same actions and seed plays the same game (``pome eval --video``).
     """
+    import gymnasium as gym
+    from gymnasium.vector import AutoresetMode
+
+    from pome_cli.envs.env_wrappers import AtariLearningSignals, EpisodeStatistics
+
     spec = resolve_env(env_cfg.id)
     if spec.family == "atari":
         from ale_py.vector_env import AtariVectorEnv

@@ -171,7 +171,13 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
 
 
 def find_runs(sweep_dir: Path) -> tuple[list[RunData], list[str]]:
-    """Every run of a sweep directory, and the preset order (the plan's when known)."""
+    """Every run of a sweep directory, and the preset order (the plan's when known).
+
+    A run's env is its directory's name with an Atari game's spelling made canonical
+    (:func:`~pome_cli.envs.factory.canonical_env_id`): a ``Seaquest-v4/`` or ``seaquest/``
+    made by hand, or by an older version, is a run of ``Seaquest``, one row with the others.
+    """
+    from pome_cli.envs.factory import canonical_env_id
     from pome_cli.experiments.sweep.lock import is_locked
     from pome_cli.experiments.sweep.state import read_sweep_file
 
@@ -188,11 +194,12 @@ def find_runs(sweep_dir: Path) -> tuple[list[RunData], list[str]]:
         state = entry.get("state")
         if state == "running" and not live:
             state = None
-        runs[key] = _load_run(path, preset, env, seed, state, entry.get("error"))
+        runs[key] = _load_run(path, preset, canonical_env_id(env), seed, state,
+                              entry.get("error"))
     for key, entry in entries.items():
         if key not in runs:
             status = "failed" if entry.get("state") == "failed" else "missing"
-            runs[key] = RunData(entry["preset"], entry["env"], int(entry["seed"]),
+            runs[key] = RunData(entry["preset"], canonical_env_id(entry["env"]), int(entry["seed"]),
                                 sweep_dir / key, status, total_steps=entry.get("total_steps"),
                                 note=entry.get("error") or "")
     if not runs:
@@ -553,7 +560,7 @@ def write_plots(cells: list[Cell], out: Path) -> list[Path]:
     figure = _figure_class()
     if figure is None:
         print('warning: matplotlib is not installed, so no plots were written: '
-              'pip install "pome-rl[sweep]"', file=sys.stderr)
+              'pip install -e ".[sweep]"', file=sys.stderr)
         return []
     plots = out / "plots"
     plots.mkdir(parents=True, exist_ok=True)

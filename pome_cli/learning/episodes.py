@@ -23,9 +23,16 @@ class EpisodeStats:
     ``window`` scores over iterations; each game is also handed to the ``sinks`` (the run
     logger's ``episodes.csv``, an ``on_episode`` callback)."""
 
-    def __init__(self, sinks: Sequence[GameSink] = (), *, window: int = 100) -> None:
+    def __init__(
+        self,
+        sinks: Sequence[GameSink] = (),
+        *,
+        window: int = 100,
+        recent: Sequence[float] = (),
+    ) -> None:
         self.sinks = tuple(sinks)
-        self.recent: deque[float] = deque(maxlen=window)
+        self.recent: deque[float] = deque(recent, maxlen=window)
+        """The last ``window`` scores, starting from ``recent`` (a resumed run's games)."""
         self.scores: list[float] = []
         self.lengths: list[int] = []
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,7 +21,23 @@ from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.errors import UserError
 from pome_cli.runs.seeds import SeedPlan
 
-__all__ = ["EvalResult", "evaluate_checkpoint", "grid_to_rgb"]
+__all__ = ["EvalResult", "FinishedGame", "evaluate_checkpoint", "grid_to_rgb"]
+
+
+@dataclass(frozen=True)
+class FinishedGame:
+    """One game that ``evaluate_checkpoint`` finished, as its ``on_game`` callback gets it."""
+
+    index: int
+    """Its place in ``EvalResult.scores`` (and ``eval.json``'s ``scores``), from 0."""
+    episodes: int
+    """How many games the evaluation plays in all."""
+    score: float
+    length: int
+    elapsed: float
+    """Seconds since the first game started (the games run side by side, one per env)."""
+    in_video: bool
+    """Whether this is the game that the video frames show."""
 
 
 @dataclass
@@ -32,6 +50,8 @@ class EvalResult:
     global_step: int
     deterministic: bool
     seed: int
+    video_game: int | None = None
+    """Index in ``scores`` of the game the video frames show; ``None`` without a video."""
 
     @property
     def mean(self) -> float:
@@ -84,6 +104,17 @@ def _frame(family: str, obs: np.ndarray, envs: Any) -> np.ndarray | None:
     return None if first is None else np.asarray(first, dtype=np.uint8)
 
 
+def _check_renders(envs: Any, env: str) -> None:
+    """:class:`UserError` (one line) if a Gymnasium env cannot render its frames."""
+    try:
+        frames = envs.render()
+    except Exception as exc:  # e.g. DependencyNotInstalled: pygame for classic control
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise UserError(f"--video: {env} cannot render its frames: {first}") from None
+    if frames is None:
+        raise UserError(f"--video: {env} does not render frames (no rgb_array render mode)")
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     *,
@@ -92,8 +123,13 @@ def evaluate_checkpoint(
     deterministic: bool = False,
     video_frames: list[np.ndarray] | None = None,
     device: str = "cpu",
+    on_game: Callable[[FinishedGame], None] | None = None,
 ) -> EvalResult:
-    """Plays ``episodes`` whole games; appends the first game's frames to ``video_frames``."""
+    """Plays ``episodes`` whole games; appends the first game's frames to ``video_frames``.
+
+    The frames are those of env 0's first game, which need not be the first to finish: its
+    index in the scores is ``EvalResult.video_game``. ``on_game`` is called as each game ends.
+    """
     if episodes < 1:
         raise UserError("--episodes must be >= 1")
     state = load_checkpoint(checkpoint)
@@ -128,6 +164,8 @@ def evaluate_checkpoint(
         done_count = np.zeros(num_envs, dtype=int)
         scores: list[float] = []
         lengths: list[int] = []
+        video_game: int | None = None
+        started = time.monotonic()
         obs, _ = envs.reset(seed=seed)
         recording = video_frames is not None
 
@@ -135,6 +173,8 @@ def evaluate_checkpoint(
             if frame is not None:
                 video_frames.append(frame)  # type: ignore[union-attr]
 
+        if recording and spec.family == "gym":
+            _check_renders(envs, spec.display)  # before the games, not after them
         if recording:
             record(screen.reset(seed=seed)[0][0, -1] if screen is not None
                    else _frame(spec.family, obs, envs))
@@ -153,15 +193,27 @@ def evaluate_checkpoint(
                     screen_obs = screen_info["final_obs"]
                 record(screen_obs[0, -1])
             elif recording:
-                record(_frame(spec.family, obs, envs))
+                shown = obs
+                if spec.family == "minatar" and "_final_obs" in info and info["_final_obs"][0]:
+                    shown = info["final_obs"][:1]  # the game's last grid, not the next game's
+                record(_frame(spec.family, shown, envs))
             if "_episode" in info:
                 for i in np.flatnonzero(info["_episode"]):
-                    if i == 0 and recording:
+                    in_video = bool(i == 0 and recording)
+                    if in_video:
                         recording = False
                     if done_count[i] < quota[i]:
                         done_count[i] += 1
+                        if in_video:
+                            video_game = len(scores)
                         scores.append(float(info["episode"]["r"][i]))
                         lengths.append(int(info["episode"]["l"][i]))
+                        if on_game is not None:
+                            on_game(FinishedGame(
+                                index=len(scores) - 1, episodes=episodes, score=scores[-1],
+                                length=lengths[-1], elapsed=time.monotonic() - started,
+                                in_video=in_video,
+                            ))
     finally:
         envs.close()
         if screen is not None:
@@ -173,6 +225,7 @@ def evaluate_checkpoint(
         global_step=int(state["global_step"]),
         deterministic=deterministic,
         seed=seed,
+        video_game=video_game,
     )
 
 

@@ -31,7 +31,7 @@ annealing does not recompile it.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from pome_cli import __version__
+from pome_cli.envs import env_state
 from pome_cli.envs.factory import make_envs
 from pome_cli.learning.agents import ActorCritic, build_agent
 from pome_cli.learning.episodes import EpisodeStats
@@ -154,6 +155,9 @@ class Trainer:
         self.minibatch_generator.manual_seed(self.seeds.minibatch_generator_seed)
         self.global_step = 0
         self.iteration = 0
+        self.env_state: dict[str, Any] | None = None
+        """The envs' state at the last iteration boundary, as plain data; ``None`` where the
+        envs cannot give it (they then restart on resume)."""
         # The frame layout of the agent's first convolution is also that of the rollout's
         # observation buffer (and so of every minibatch gathered from it).
         frames_first = len(single_obs.shape) == 3 and not self.agent.channels_last_input
@@ -190,7 +194,7 @@ class Trainer:
             model_epochs=pome.model_epochs,
             model_minibatches=pome.model_minibatches,
             model_loss_coef=pome.model_loss_coef,
-            model_max_grad_norm=cfg.ppo.max_grad_norm,
+            model_max_grad_norm=pome.model_max_grad_norm,
             frame_prediction=pome.frame_prediction,
             device=self.device,
             seed=self.seeds.wrapper_seed,
@@ -242,6 +246,7 @@ class Trainer:
             "iteration": self.iteration,
             "rng": rng if rng is not None else self._rng_state(),
             "env": self.spec.__dict__,
+            "env_state": self.env_state,
             "pome_version": __version__,
         }
 
@@ -252,6 +257,7 @@ class Trainer:
         self.envs.load_state_dict(state["wrapper"])
         self.global_step = int(state["global_step"])
         self.iteration = int(state["iteration"])
+        self.env_state = state.get("env_state")
         rng = state.get("rng", {})
         if "action" in rng:
             self.action_generator.set_state(rng["action"])
@@ -303,23 +309,25 @@ class Trainer:
         on_iteration: Callable[[IterationMetrics], None] | None = None,
         on_episode: Callable[[int, float, int], None] | None = None,
         max_iterations: int | None = None,
+        recent_scores: Sequence[float] = (),
     ) -> TrainResult:
         """Trains until ``num_iterations`` (or ``max_iterations`` more), or until stopped.
 
         Each iteration is the paper's Algorithm 1: collect a rollout, take its advantages
         from the wrapper, update the agent, log, checkpoint. Writes ``checkpoints/latest.pt``
         every ``checkpoint_every`` iterations and when stopped, and ``checkpoints/final.pt``
-        at the end.
+        at the end. ``recent_scores``: the scores the recent-score display starts from (a
+        resumed run's last games, from its ``episodes.csv``).
         """
         layout = RunLayout(run_dir)
         buffers = self._new_buffers()
         sinks = [logger.log_episode] + ([on_episode] if on_episode is not None else [])
-        episodes = EpisodeStats(sinks)
+        episodes = EpisodeStats(sinks, recent=recent_scores)
         step_rate = StepRate(self.global_step)
         last_iteration = self.cfg.num_iterations
         if max_iterations is not None:
             last_iteration = min(last_iteration, self.iteration + max_iterations)
-        next_obs, _ = self.envs.reset(seed=self.seeds.env_reset_seed(self.iteration))
+        next_obs = self._start_envs()
 
         for iteration in range(self.iteration + 1, last_iteration + 1):
             rng_at_start = self._rng_state()
@@ -331,6 +339,7 @@ class Trainer:
             if collected is None:  # stopped during the rollout: it is dropped
                 return self._interrupt(layout, rng_at_start)
             next_obs, last_info = collected
+            self.env_state = env_state.capture(self.raw_envs, next_obs)
             self.global_step += self.cfg.batch_size
             rollout = self._advantages(last_info)
             with timer.phase("update"):
@@ -344,6 +353,17 @@ class Trainer:
             if stop:
                 return self._interrupt(layout, None)
         return self._finish(layout)
+
+    def _start_envs(self) -> np.ndarray:
+        """The observations the next rollout starts from: the saved games in progress where
+        the envs could give their state (:mod:`pome_cli.envs.env_state`), else new games."""
+        next_obs, _ = self.envs.reset(seed=self.seeds.env_reset_seed(self.iteration))
+        if self.env_state is not None:
+            next_obs = env_state.restore(self.raw_envs, self.env_state)
+            self.envs.continue_from(next_obs)
+        else:
+            self.env_state = env_state.capture(self.raw_envs, next_obs)
+        return next_obs
 
     def _new_buffers(self) -> RolloutBuffers:
         return RolloutBuffers.zeros(
@@ -441,6 +461,7 @@ class Trainer:
             clip_coef=self.clip_coef(self.iteration),
             episodic_return=episodes.mean_score,
             episodic_length=episodes.mean_length,
+            forced_share=float(np.mean(rollout["forced"])),
             **losses,
             bonus_mean=float(bonuses.mean()),
             bonus_abs_mean=float(np.abs(bonuses).mean()),

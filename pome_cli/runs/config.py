@@ -46,7 +46,7 @@ CONFIG_SUFFIXES = (".yaml", ".yml")
 """A ``--preset``/``--presets`` item ending in one of these is a config file, not a preset."""
 BASE_KEY = "base"
 """The key of a config file naming what it builds on: a preset, or a file beside it."""
-DERIVED_KEYS = ("batch_size", "minibatch_size", "num_iterations")
+DERIVED_KEYS = ("batch_size", "minibatch_size", "num_iterations", "planned_timesteps")
 """Properties of :class:`Config`, computed from other keys; a config never sets them."""
 BASE_PREFIX = "_"
 """A preset whose name starts with this is a base: others build on it, it is not run."""
@@ -68,7 +68,8 @@ class EnvConfig:
     """Which environment, and how it is vectorised and preprocessed."""
 
     id: str = "Seaquest"
-    """Atari game (paper name ``Seaquest`` or ROM id ``seaquest``), MinAtar id, or Gymnasium id."""
+    """Atari game (paper name ``Seaquest``; ``seaquest``, ``Seaquest-v4``, ``ALE/Seaquest-v5``
+    ... are stored as it), MinAtar id, or Gymnasium id."""
     num_envs: int = 8
     """Parallel environments (ppo2's actors)."""
     num_threads: int = 0
@@ -93,6 +94,13 @@ class EnvConfig:
     """Gymnasium envs: override the env's time limit (agent steps)."""
     vectorization: str = "sync"
     """Gymnasium envs: 'sync' (one process) or 'async' (a process per env)."""
+
+    def __post_init__(self) -> None:
+        # One id per game, whatever spelling was given: config.yaml, the checkpoints, `config
+        # diff` and the report see the canonical one (`Seaquest`, not `Seaquest-v4`).
+        from pome_cli.runs.env_ids import canonical_env_id
+
+        self.id = canonical_env_id(self.id)
 
 
 @dataclass
@@ -155,6 +163,9 @@ class PomeConfig:
     """Minibatches per pass of the dynamics model."""
     model_loss_coef: float = 2.0
     """c_T: the model trains on c_T·L_T + L_r (L_r reaches only the reward head)."""
+    model_max_grad_norm: float | None = 0.5
+    """Clip the dynamics model's gradient norm to this (its own clip, not ppo.max_grad_norm);
+    null: no clip."""
     frame_prediction: str = "newest"
     """Frame model: 'newest' (predict the new frame, copy the known ones) or 'all'."""
 
@@ -180,7 +191,10 @@ class Config:
     checkpoint_every: int = 25
     """Write checkpoints/latest.pt every this many iterations."""
     precision: str = "fp32"
-    """'fp32', 'bf16' (autocast for convolutions and matmuls; losses stay fp32), or 'auto'."""
+    """'fp32', 'bf16' or 'auto' (bf16 where the hardware has it natively). bf16 autocast runs
+    the agent's convolutions and the whole dynamics model (its convolutions and linear layers)
+    in bf16; the agent's dense layers and heads, every value, advantage and loss stay fp32 (an
+    MLP agent runs in fp32 throughout)."""
     channels_last: bool = True
     """Frame networks: channels-last memory layout (same math, faster CPU convolutions)."""
     compile: str = "none"
@@ -207,8 +221,33 @@ class Config:
         """Rollout-and-update iterations: ``total_timesteps // batch_size``."""
         return self.ppo.total_timesteps // self.batch_size
 
+    @property
+    def planned_timesteps(self) -> int:
+        """The agent steps the run will take: ``num_iterations × batch_size`` (the budget
+        rounded down to whole rollouts)."""
+        return self.num_iterations * self.batch_size
+
     def __post_init__(self) -> None:
         _validate(self)
+
+
+def derived_line(cfg: Config) -> str:
+    """The derived sizes as one YAML comment line (``config.yaml``, dry runs, presets show)."""
+    return (
+        f"# derived: batch_size={cfg.batch_size} minibatch_size={cfg.minibatch_size} "
+        f"num_iterations={cfg.num_iterations} planned_timesteps={cfg.planned_timesteps}\n"
+    )
+
+
+def rounding_note(cfg: Config) -> str | None:
+    """One line when the step budget is not a whole number of rollouts, else ``None``."""
+    total, planned = cfg.ppo.total_timesteps, cfg.planned_timesteps
+    if planned == total:
+        return None
+    return (
+        f"ppo.total_timesteps {total:,} → {planned:,} steps: {cfg.num_iterations:,} "
+        f"iterations of {cfg.batch_size:,} (env.num_envs × ppo.num_steps)"
+    )
 
 
 def _validate(cfg: Config) -> None:
@@ -243,6 +282,8 @@ def _validate(cfg: Config) -> None:
     need(math.isfinite(pome.alpha) and pome.alpha >= 0, "pome.alpha must be >= 0")
     need(pome.model_epochs >= 0, "pome.model_epochs must be >= 0")
     need(pome.model_minibatches >= 1, "pome.model_minibatches must be >= 1")
+    need(pome.model_max_grad_norm is None or pome.model_max_grad_norm > 0,
+         f"pome.model_max_grad_norm must be > 0 or null, got {pome.model_max_grad_norm}")
     need(cfg.checkpoint_every >= 1, "checkpoint_every must be >= 1")
     for key, allowed in choices().items():
         problem = _choice_problem(key, _get(cfg, key), allowed)

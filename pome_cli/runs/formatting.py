@@ -48,6 +48,19 @@ def clock(seconds: float | None) -> str:
     return f"{days}d {text}" if days else text
 
 
+def eta(steps_left: float, steps_per_second: float | None) -> str:
+    """The time ``steps_left`` take at ``steps_per_second``, as a :func:`clock`; ``"—"`` when
+    the rate is unknown or not positive (the ETA of ``pome run``'s bar and of its lines)."""
+    if not _known(steps_per_second) or steps_per_second <= 0:
+        return MISSING
+    return clock(max(steps_left, 0) / steps_per_second)
+
+
+def progress(done: float, total: float) -> str:
+    """``done/total`` with thousands separated: ``1024, 10_000`` → ``"1,024/10,000"``."""
+    return f"{integer(done)}/{integer(total)}"
+
+
 def percent(x: float | None) -> str:
     """A signed percentage: ``12.34`` → ``"+12.3%"``; ``"—"`` if unknown."""
     return f"{x:+.1f}%" if _known(x) else MISSING

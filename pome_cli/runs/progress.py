@@ -1,31 +1,41 @@
-"""The terminal progress display of ``pome run``: a rich bar, or plain lines when piped."""
+"""The terminal progress display of ``pome run``: a rich bar, or plain lines when piped.
+
+Both write steps, SPS, the score, α and the ETA through :mod:`pome_cli.runs.formatting`, so
+they read the same: ``1,024/10,000`` steps, ETA ``00:11:42`` (``2d 03:00:00`` over a day),
+the ETA being the steps left at the iteration's SPS.
+"""
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import Any
 
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import BarColumn, Progress, ProgressColumn, Task, TextColumn
+from rich.text import Text
 
 from pome_cli.runs import formatting
 from pome_cli.runs.metrics import IterationMetrics
 
 
-class TrainingProgress:
-    """Steps done/total, SPS, recent mean score, α and ETA, updated once per iteration."""
+class _ElapsedColumn(ProgressColumn):
+    """The time since the bar started, as a :func:`~pome_cli.runs.formatting.clock`."""
 
-    def __init__(self, total_steps: int, start_step: int, *, title: str) -> None:
+    def render(self, task: Task) -> Text:
+        return Text(formatting.clock(task.elapsed or 0.0), style="progress.elapsed")
+
+
+class TrainingProgress:
+    """Steps done/total, SPS, recent mean score, α and ETA, updated once per iteration.
+
+    ``console``: where the bar or the lines go (default: stderr); a bar when it is a terminal.
+    """
+
+    def __init__(
+        self, total_steps: int, start_step: int, *, title: str, console: Console | None = None
+    ) -> None:
         self.total = total_steps
-        self.console = Console(stderr=True)
+        self.console = console if console is not None else Console(stderr=True)
         self.interactive = self.console.is_terminal
         self._last_line = 0.0
         self.title = title
@@ -34,19 +44,19 @@ class TrainingProgress:
             self._progress = Progress(
                 TextColumn("[bold]{task.description}"),
                 BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("steps"),
+                TextColumn("{task.fields[steps]} steps"),
                 TextColumn("{task.fields[sps]} SPS"),
                 TextColumn("score {task.fields[score]}"),
                 TextColumn("α {task.fields[alpha]}"),
-                TimeElapsedColumn(),
-                TextColumn("ETA"),
-                TimeRemainingColumn(),
+                _ElapsedColumn(),
+                TextColumn("ETA {task.fields[eta]}"),
                 console=self.console,
                 transient=False,
             )
             self._task = self._progress.add_task(
-                title, total=total_steps, completed=start_step, sps="—", score="—", alpha="—"
+                title, total=total_steps, completed=start_step,
+                steps=formatting.progress(start_step, total_steps), sps=formatting.MISSING,
+                score=formatting.MISSING, alpha=formatting.MISSING, eta=formatting.MISSING,
             )
 
     def __enter__(self) -> TrainingProgress:
@@ -61,19 +71,22 @@ class TrainingProgress:
     def update(self, metrics: IterationMetrics) -> None:
         """Shows one iteration's record (the ``on_iteration`` callback of ``Trainer.train``)."""
         step, sps = metrics.global_step, metrics.sps
+        steps = formatting.progress(step, self.total)
+        rate = formatting.number(sps, 0)
         score, alpha = formatting.number(metrics.recent_score), formatting.number(metrics.alpha, 3)
+        eta = formatting.eta(self.total - step, sps)
         if self._progress is not None:
             self._progress.update(
-                self._task, completed=step, sps=f"{sps:,.0f}", score=score, alpha=alpha
+                self._task, completed=step, steps=steps, sps=rate, score=score, alpha=alpha,
+                eta=eta,
             )
             return
         now = time.monotonic()
         if now - self._last_line >= 10.0 or step >= self.total:
             self._last_line = now
-            eta = (self.total - step) / sps if sps and sps > 0 else float("nan")
             print(
-                f"[{self.title}] step {step:,}/{self.total:,} | {sps:,.0f} SPS | "
-                f"score {score} | α {alpha} | ETA {formatting.clock(eta)}",
-                file=sys.stderr,
+                f"[{self.title}] step {steps} | {rate} SPS | score {score} | α {alpha} | "
+                f"ETA {eta}",
+                file=self.console.file,
                 flush=True,
             )

@@ -3,7 +3,9 @@
 What a run directory holds, and under which names, is :mod:`pome_cli.runs.layout`. A new one
 is first built under a temporary name beside its target and renamed into place once its
 config file is written, so a directory with the run's name is always a complete run
-directory.
+directory. It gets the mode the user's umask gives a new directory (``0o777 & ~umask``, e.g.
+0755), not the 0700 of the temporary one; the files in it are made as any new file is
+(``0o666 & ~umask``).
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ def create_run_dir(path: Path, cfg: Config) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
     try:
+        os.chmod(tmp, new_dir_mode())  # mkdtemp's is 0700, whatever the umask
         staged = RunLayout(tmp)
         staged.checkpoints.mkdir()
-        staged.config.write_text(config_mod.to_yaml(cfg))
+        # The derived sizes as a comment: the steps that will run, not only the budget asked.
+        staged.config.write_text(config_mod.to_yaml(cfg) + config_mod.derived_line(cfg))
         if path.exists():
             path.rmdir()
         os.replace(tmp, path)
@@ -48,6 +52,13 @@ def create_run_dir(path: Path, cfg: Config) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return path
+
+
+def new_dir_mode() -> int:
+    """The mode ``mkdir`` would give a new directory: ``0o777`` less the umask."""
+    from pome_cli.runs.checkpoint import current_umask
+
+    return 0o777 & ~current_umask()
 
 
 def is_run_dir(path: Path) -> bool:

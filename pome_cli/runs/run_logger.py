@@ -9,11 +9,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import netrc
 import os
 import sys
+from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -27,19 +29,22 @@ EPISODE_COLUMNS = ("global_step", "score", "length")
 
 
 def _keep_rows_until(path: Path, columns: tuple[str, ...], last_step: int) -> None:
-    """Rewrites a CSV keeping the well-formed rows with ``global_step <= last_step``."""
+    """Rewrites a CSV keeping the well-formed rows with ``global_step <= last_step``, under
+    the header ``columns`` (a column the file was written without is ``nan`` in its rows)."""
     if not path.exists():
         return
     kept = []
     with path.open(newline="") as f:
-        for row in csv.DictReader(f):
+        reader = csv.DictReader(f)
+        width = len(reader.fieldnames or ())
+        for row in reader:
             try:
-                complete = len(row) == len(columns) and None not in row.values()
+                complete = len(row) == width and None not in row.values()
                 if complete and int(float(row["global_step"])) <= last_step:
                     kept.append(row)
-            except (TypeError, ValueError):
+            except (KeyError, TypeError, ValueError):
                 continue
-    lines = [",".join(columns)] + [",".join(str(r[c]) for c in columns) for r in kept]
+    lines = [",".join(columns)] + [",".join(str(r.get(c, "nan")) for c in columns) for r in kept]
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
@@ -78,6 +83,17 @@ class RunLogger:
 
             self._tb = SummaryWriter(str(self.run_dir / "tensorboard"))
         self._wandb = self._start_wandb(config, run_name) if track else None
+
+    def recent_scores(self, window: int = 100) -> list[float]:
+        """The raw scores of the last ``window`` games already in ``episodes.csv`` (after a
+        resume's trim): what the recent-score display starts from."""
+        scores: deque[float] = deque(maxlen=window)
+        self._episodes.flush()
+        with self.episodes_path.open(newline="") as f:
+            for row in csv.DictReader(f):
+                with contextlib.suppress(KeyError, TypeError, ValueError):
+                    scores.append(float(row["score"]))
+        return list(scores)
 
     @staticmethod
     def _open(path: Path, columns: tuple[str, ...]) -> Any:

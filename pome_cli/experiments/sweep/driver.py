@@ -5,9 +5,12 @@ The driver validates the plan, takes the directory's lock, reconciles ``sweep.js
 run directories, and submits one :func:`~pome_cli.experiments.sweep.worker.execute_run` task
 per run that is not finished, at most as many at a time as fit. A run whose attempt dies (see
 :func:`~pome_cli.experiments.sweep.outcome.should_retry`) is submitted again, up to
-``--max-retries`` times, and resumes from its ``latest.pt``. SIGINT or SIGTERM stops the runs
-in flight (each writes ``latest.pt``) and exits 130 or 143; otherwise the exit code is 0
-when every run finished and 1 when some failed.
+``--max-retries`` times, and resumes from its ``latest.pt``. A run is finished when it has
+its ``final.pt`` (:func:`~pome_cli.experiments.sweep.outcome.settle`: the rule of the next
+sweep and of ``pome report``), even if its process then exited non-zero or died; such a run
+is neither retried nor failed, and gets a warning. SIGINT or SIGTERM stops the runs in
+flight (each writes ``latest.pt``) and exits 130 or 143; otherwise the exit code is 0 when
+every run finished (warnings or not) and 1 when some failed.
 """
 
 from __future__ import annotations
@@ -21,11 +24,17 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from pome_cli.experiments.sweep.estimate import count, dry_run, steps_left, summary_line
+from pome_cli.experiments.sweep.estimate import (
+    count,
+    dry_run,
+    finished_count,
+    steps_left,
+    summary_line,
+)
 from pome_cli.experiments.sweep.jobs import build_jobs
 from pome_cli.experiments.sweep.lock import sweep_lock
 from pome_cli.experiments.sweep.options import SweepOptions, check_options
-from pome_cli.experiments.sweep.outcome import classify_ray_error, should_retry
+from pome_cli.experiments.sweep.outcome import classify_ray_error, settle, should_retry
 from pome_cli.experiments.sweep.plan import RunSpec, build_plan
 from pome_cli.experiments.sweep.progress import SweepProgress
 from pome_cli.experiments.sweep.ray_backend import (
@@ -112,7 +121,7 @@ class SweepDriver:
 
     def _finish(self, key: str, ref: Any) -> None:
         entry = self.record.runs[key]
-        result = self._outcome(key, ref)
+        result = settle(self._outcome(key, ref), RunLayout(self.record.out / key).is_finished())
         self.live.pop(key, None)
         if result.get("action") == "skip":  # finished before the task started: no attempt
             entry["attempts"] = max(0, int(entry["attempts"]) - 1)
@@ -125,10 +134,14 @@ class SweepDriver:
         if self._retry(key, result):
             return
         entry["state"] = result["state"]
+        if entry["state"] == "finished":  # the error, if any, stays in the history
+            entry.update(error=None, warning=result["warning"])
         self.record.save()
         steps = f"{integer(entry['steps'])}/{integer(entry['total_steps'])} steps"
         if entry["state"] == "finished":
             self.progress.event(f"done   {key} ({steps}, {result.get('wall_s', 0):.1f}s)")
+            if entry["warning"]:
+                self.progress.event(f"warning: {key} {entry['warning']}")
         elif entry["state"] == "interrupted":
             self.progress.event(f"stopped {key} at {steps}")
         else:
@@ -185,7 +198,7 @@ class SweepDriver:
                        "steps": run_progress(layout.root)[0]}
             record_attempt(entry, outcome)
             entry.update(state=outcome["state"], ended=now(), steps=outcome["steps"],
-                         error=outcome["error"])
+                         error=outcome["error"], warning=None)
         self.record.save()
 
 
@@ -279,10 +292,13 @@ def _drive(record: SweepRecord, specs: list[RunSpec], jobs: dict[str, dict],
 
 
 def final_report(record: SweepRecord, elapsed: float, tries: dict[str, int]) -> int:
-    """Prints what became of the runs, each failed one with its last error; the exit code."""
+    """Prints what became of the runs, each failed one with its last error and each finished
+    one with a warning; the exit code (a warning does not make it 1)."""
     c = record.counts()
-    print(f"sweep {record.out}: {c['finished']} finished, {c['failed']} failed, "
+    print(f"sweep {record.out}: {finished_count(record)}, {c['failed']} failed, "
           f"{c['pending'] + c['interrupted']} left ({duration(elapsed)})")
+    for key, warning in record.warnings().items():
+        print(f"  warning: {key} {warning} (log: {record.log(key)})")
     failed = [(k, r) for k, r in record.runs.items() if r["state"] == "failed"]
     for key, entry in failed:
         attempts = tries.get(key, 1)

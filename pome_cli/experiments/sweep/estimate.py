@@ -26,6 +26,12 @@ def steps_left(record: SweepRecord) -> int:
                if r["state"] != "finished")
 
 
+def finished_count(record: SweepRecord) -> str:
+    """``"3 finished"``, or ``"3 finished (1 with warnings)"`` when some have a warning."""
+    n, warned = record.counts()["finished"], len(record.warnings())
+    return f"{n} finished" + (f" ({warned} with warnings)" if warned else "")
+
+
 def summary_line(record: SweepRecord, specs: list[RunSpec]) -> str:
     """Two lines: the plan's size, and what is finished, to resume and to start."""
     plan = record.plan
@@ -39,7 +45,7 @@ def summary_line(record: SweepRecord, specs: list[RunSpec]) -> str:
         f"sweep {record.out}: {len(specs)} runs = {count(len(plan.presets), 'preset')} × "
         f"{count(len(plan.envs), 'env')} × {count(len(plan.seeds), 'seed')}, "
         f"{integer(total)} agent steps\n"
-        f"  {c['finished']} finished, {resume} to resume, {start} to start{rerun}; "
+        f"  {finished_count(record)}, {resume} to resume, {start} to start{rerun}; "
         f"{integer(steps_left(record))} steps left"
     )
 

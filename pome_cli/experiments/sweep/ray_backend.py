@@ -17,7 +17,7 @@ from typing import Any
 from pome_cli.experiments.sweep.outcome import last_error_line
 from pome_cli.runs.errors import UserError
 
-INSTALL_HINT = 'pip install "pome-rl[sweep]"'
+INSTALL_HINT = 'pip install -e ".[sweep]" (in the pome checkout)'
 DEFAULT_RAY_CLIENT_PORT = 10001
 DEFAULT_GCS_PORT = 6379
 

@@ -1,10 +1,13 @@
 """``sweep.json``: a sweep's plan and the state of each of its runs (:class:`SweepRecord`).
 
 Each run's entry holds its state (``pending``, ``running``, ``finished``, ``failed``,
-``interrupted``), its steps, SPS, last error, the number of attempts ever made and their
-``history`` (one item per attempt: how it started, how and why it ended). The file is
-written atomically after every change. Opening it reconciles each entry with what the run's
-directory holds, so a driver that died, or a checkpoint deleted by hand, reads right.
+``interrupted``), its steps, SPS, last error, its ``warning`` (a finished run whose process
+did not exit 0 after writing ``final.pt``; its exit code and error are in its history), the
+number of attempts ever made and their ``history`` (one item per attempt: how it started,
+how and why it ended). The file is written atomically after every change. Opening it
+reconciles each entry with what the run's directory holds (a run is finished when it has
+its final checkpoint: :meth:`RunLayout.is_finished`, the rule of the attempt's outcome and
+of ``pome report`` too), so a driver that died, or a checkpoint deleted by hand, reads right.
 Where the sweep keeps each run's log (``logs/<run key>.log``) is here too.
 """
 
@@ -15,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pome_cli.experiments.sweep.outcome import finished_warning
 from pome_cli.experiments.sweep.plan import Plan, RunSpec
 from pome_cli.runs.errors import UserError
 from pome_cli.runs.layout import RunLayout
@@ -108,6 +112,11 @@ class SweepRecord:
         """The log of run ``key``."""
         return log_path(self.out, key)
 
+    def warnings(self) -> dict[str, str]:
+        """``{run key: warning}`` of the finished runs that have one, in the plan's order."""
+        return {key: run["warning"] for key, run in self.runs.items()
+                if run["state"] == "finished" and run.get("warning")}
+
 
 def _check_same_plan(out: Path, data: dict[str, Any], plan: Plan) -> None:
     """:class:`UserError` unless ``data`` (a ``sweep.json``) holds ``plan``."""
@@ -134,21 +143,37 @@ def reconcile(run_dir: Path, spec: RunSpec, old: dict[str, Any] | None) -> dict[
         "preset": spec.preset, "env": spec.env, "seed": spec.seed, "dir": spec.key,
         "state": "pending", "action": None, "attempts": 0, "steps": 0,
         "total_steps": spec.total_steps, "sps": None, "error": None,
-        "started": None, "ended": None, "history": [],
+        "started": None, "ended": None, "warning": None, "history": [],
     }
     if old:
         entry.update({k: v for k, v in old.items() if k in entry and k != "total_steps"})
     layout = RunLayout(run_dir)
     entry["steps"] = run_progress(run_dir)[0]
     if layout.is_finished():
+        if entry["state"] != "finished" and not entry["warning"]:
+            entry["warning"] = _last_attempt_warning(entry)
         entry["state"] = "finished"
         entry["error"] = None
-    elif entry["state"] in ("running", "finished"):
+        return entry
+    entry["warning"] = None  # a finished run's, whose final checkpoint is gone
+    if entry["state"] in ("running", "finished"):
         # A driver that died, or a final checkpoint deleted: the run continues from latest.pt.
         entry["state"] = "interrupted" if layout.is_run_dir() else "pending"
     elif entry["state"] == "interrupted" and not layout.is_run_dir():
         entry["state"] = "pending"
     return entry
+
+
+def _last_attempt_warning(entry: dict[str, Any]) -> str | None:
+    """The warning of a run found finished that its entry did not record so: that of its
+    last attempt's exit, when that attempt is in the history (a sweep that recorded a run
+    that exited non-zero after writing ``final.pt`` as failed); else ``None`` (the attempt
+    that finished it never reported back: its driver died)."""
+    history = entry.get("history") or []
+    last = history[-1] if history else None
+    if not isinstance(last, dict) or last.get("attempt") != entry.get("attempts"):
+        return None
+    return finished_warning(last.get("returncode"), last.get("error"))
 
 
 def record_attempt(entry: dict[str, Any], outcome: dict[str, Any]) -> None:

@@ -99,6 +99,8 @@ def execute_run(job: dict[str, Any]) -> dict[str, Any]:
     most there will be, and how the one before ended) for the log's header. A run directory
     with its final checkpoint is not touched; one with its config is resumed (from
     ``latest.pt``, or from the start when there is none yet); otherwise the run starts anew.
+    An attempt that wrote the final checkpoint is ``finished`` whatever its exit code; its
+    code and last error are returned all the same (see :func:`classify_exit`).
     """
     run_dir, log = Path(job["run_dir"]), Path(job["log"])
     layout = RunLayout(run_dir)
