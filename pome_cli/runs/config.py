@@ -164,8 +164,8 @@ class PomeConfig:
     model_loss_coef: float = 2.0
     """c_T: the model trains on c_T·L_T + L_r (L_r reaches only the reward head)."""
     model_max_grad_norm: float | None = 0.5
-    """Clip the dynamics model's gradient norm to this (its own clip, not ppo.max_grad_norm);
-    null: no clip."""
+    """Clip the dynamics model's gradient norm to this, or null for no clip: its own clip, not
+    ppo.max_grad_norm (0.5 measured best for the frame model: docs/results/model_clip/)."""
     frame_prediction: str = "newest"
     """Frame model: 'newest' (predict the new frame, copy the known ones) or 'all'."""
 
