@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from pome_cli.envs.factory import paper_games
+from pome_cli.learning.distributions import CATEGORICAL
 
 ATARI_PRESETS = ["atari-ppo", "atari-decay", "atari-nondecay", "atari-model-based"]
 
@@ -169,6 +170,9 @@ def test_presets_and_envs_listings(pome):
             "cartpole-pome",
             "minatar-ppo",
             "minatar-pome",
+            "mujoco-ppo",
+            "mujoco-pome",
+            "mujoco-decay",
         ]
     )
     proc = pome("envs")
@@ -212,11 +216,12 @@ def test_deterministic_eval_plays_the_greedy_policy(
     def no_sampling(*args: object) -> None:
         raise AssertionError("a deterministic evaluation sampled an action")
 
-    monkeypatch.setattr(evaluate, "sample_actions", no_sampling)
+    monkeypatch.setattr(CATEGORICAL.__class__, "sample", no_sampling)
     assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=True).lengths == (
         greedy.lengths
     )
-    monkeypatch.setattr(evaluate, "sample_actions", lambda logits, g: (logits.argmax(-1), None))
+    monkeypatch.setattr(CATEGORICAL.__class__, "sample",
+                        lambda self, logits, g: (logits.argmax(-1), None))
     assert evaluate_checkpoint(final, episodes=3, seed=5, deterministic=False).lengths == (
         greedy.lengths
     )

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_every_preset_resolves_and_has_a_description():
     names = C.preset_names()
-    assert len(names) == 8
+    assert len(names) == 11
     for name in names:
         cfg = C.resolve(name)
         assert cfg.description

@@ -322,15 +322,6 @@ def test_a_signal_in_the_last_step_checkpoints_an_iteration_boundary(tmp_path: P
     trainer.close()
 
 
-def test_unsupported_action_space_is_one_clear_line(pome, tmp_path: Path) -> None:
-    proc = pome("run", "--preset", "cartpole-ppo", "--env", "Pendulum-v1", "--run-dir",
-                str(tmp_path / "run"))
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Discrete" in lines[0] and "Traceback" not in proc.stderr
-    assert not (tmp_path / "run").exists()
-
-
 class _RunsCode:
     """An object whose unpickling would create a file."""
 

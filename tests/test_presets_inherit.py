@@ -69,12 +69,16 @@ def test_a_few_key_fields_of_the_paper_presets() -> None:
         "cartpole-pome": ("pome", 0.1, "constant"),
         "minatar-ppo": ("model_free", 0.1, "constant"),
         "minatar-pome": ("pome", 0.1, "constant"),
+        "mujoco-ppo": ("model_free", 0.1, "constant"),
+        "mujoco-pome": ("pome", 0.1, "constant"),
+        "mujoco-decay": ("pome", 0.1, "linear"),
     }
 
 
 # --------------------------------------------------------------------------- file shapes
 def test_each_preset_is_a_base_plus_its_variant_lines() -> None:
-    families = {"atari": "_atari", "minatar": "_minatar", "cartpole": "_cartpole"}
+    families = {"atari": "_atari", "minatar": "_minatar", "cartpole": "_cartpole",
+                "mujoco": "_mujoco"}
     assert C.base_names() == sorted(families.values())
     for name in C.preset_names():
         keys = own_keys(name)

@@ -110,3 +110,18 @@ def test_resuming_a_run_logged_before_a_metrics_column_keeps_its_rows(tmp_path: 
     assert lines[0] == ",".join(METRIC_COLUMNS)
     assert len(lines) == 2 and lines[1].split(",")[0] == "64"
     assert lines[1].split(",")[METRIC_COLUMNS.index("charts/forced_share")] == "nan"
+
+
+# ------------------------------------------------------------- the README's SB3 recipe
+def test_the_readme_sb3_recipe_prints_pome_metrics(capsys: pytest.CaptureFixture[str]) -> None:
+    """The recipe as the README writes it, on a budget of one rollout: SB3's console log
+    shows the callback's ``pome/*`` values."""
+    pytest.importorskip("stable_baselines3")
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("**3. Stable-Baselines3: `PomeCallback`**", 1)[1]
+    code = section.split("```python", 1)[1].split("```", 1)[0]
+    assert "verbose=1" in code and "model.learn(100_000" in code
+    exec(code.replace("model.learn(100_000", "model.learn(64").replace(
+        'seed=1,', 'seed=1, n_steps=64, batch_size=64, n_epochs=1,'), {})
+    out = capsys.readouterr().out
+    assert "pome/" in out and "bonus_abs_mean" in out

@@ -391,11 +391,13 @@ def test_spaces_the_default_model_does_not_cover_are_refused() -> None:
     model.learn(16, callback=PomeCallback(target="model_free"))
 
 
-def test_vecnormalize_of_observations_is_refused() -> None:
-    env = VecNormalize(cartpole(), norm_obs=True, norm_reward=False)
-    with pytest.raises(ValueError, match="VecNormalize") as excinfo:
-        small_ppo(env).learn(64, callback=PomeCallback())
-    one_line_error(excinfo)
+def test_model_free_reproduces_sb3_with_vecnormalize_of_observations() -> None:
+    env = VecNormalize(cartpole(), norm_obs=True, norm_reward=True)
+    pome = PomeCallback(target="model_free")
+    before, after = learn(small_ppo(env), pome, 2 * 128)
+    assert before.truncations >= 1
+    assert_matches_sb3(before, after)
+    assert pome.last_obs_norm_drift is not None
 
 
 @pytest.mark.parametrize(

@@ -26,7 +26,8 @@ plain functions of one env:
 
 Each constructor's dynamics work on the state as stored (in float32, or in float64 and then
 rounded to float32, as its docstring says), so that its transitions are exactly the numbers the
-tests' hand-written references expect. The constructors below (:meth:`~ToyVectorEnv.affine`,
+tests' hand-written references expect. The constructors below (:meth:`~ToyVectorEnv.affine`
+and its continuous-action twin :meth:`~ToyVectorEnv.affine_box`,
 :meth:`~ToyVectorEnv.forced_actions`, :meth:`~ToyVectorEnv.chain`, :meth:`~ToyVectorEnv.table`,
 :meth:`~ToyVectorEnv.walker`, :meth:`~ToyVectorEnv.noise_frames`, :meth:`~ToyVectorEnv.stub`) are
 the envs the tests use; a new test env is a new constructor of a few lines, not a new
@@ -217,6 +218,52 @@ class ToyVectorEnv(VectorEnv):
             final_obs_mask=final_obs_mask,
             step_info=(lambda env: {"elapsed": env.elapsed.copy()}) if report_elapsed else None,
         )
+
+    @classmethod
+    def affine_box(
+        cls,
+        mode: str,
+        schedules: Sequence[Schedule],
+        *,
+        action_dim: int = 2,
+        final_obs_mask: bool = True,
+    ) -> ToyVectorEnv:
+        """:meth:`affine` with a continuous action: a ``Box(-1, 1, (action_dim,))`` float32
+        action, 2-d float states in ``[-50, 50]`` (float64 dynamics, then float32):
+
+        ``s_0 = (0.3 i − 0.2 + 0.11 e, −0.4 + 0.17 i + 0.05 e)`` for env ``i``'s episode ``e``,
+        ``s' = (0.8 s_0 + a·p + 0.25, 0.9 s_1 + a·q + 0.3)``, ``r = s_0 − 0.5 s_1 + a·u −
+        0.1 ‖a‖²`` with :meth:`box_coefficients` ``p, q, u``. The action is used as passed
+        (as float64, not clipped to the bounds).
+        """
+        push_0, push_1, reward_u = cls.box_coefficients(action_dim)
+
+        def start(i: int, e: int) -> np.ndarray:
+            return np.array([0.3 * i - 0.2 + 0.11 * e, -0.4 + 0.17 * i + 0.05 * e], np.float32)
+
+        def dynamics(i: int, state: np.ndarray, action: Any) -> tuple[np.ndarray, float]:
+            a = np.asarray(action, dtype=np.float64).reshape(action_dim)
+            s = state.astype(np.float64)
+            nxt = np.array([0.8 * s[0] + a @ push_0 + 0.25, 0.9 * s[1] + a @ push_1 + 0.3],
+                           np.float32)
+            return nxt, s[0] - 0.5 * s[1] + a @ reward_u - 0.1 * (a @ a)
+
+        return cls(
+            spaces.Box(-50.0, 50.0, (2,), np.float32),
+            spaces.Box(-1.0, 1.0, (action_dim,), np.float32),
+            start=start,
+            dynamics=dynamics,
+            schedules=schedules,
+            mode=mode,
+            final_obs_mask=final_obs_mask,
+        )
+
+    @staticmethod
+    def box_coefficients(action_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`affine_box`'s ``p_j = 0.3 (−0.5)^j``, ``q_j = −0.2 / (j + 1)`` and
+        ``u_j = 0.25 (−0.6)^j``, float64 ``(action_dim,)`` each."""
+        j = np.arange(action_dim, dtype=np.float64)
+        return 0.3 * (-0.5) ** j, -0.2 / (j + 1.0), 0.25 * (-0.6) ** j
 
     @classmethod
     def forced_actions(cls, mode: str = "same_step_object") -> ToyVectorEnv:

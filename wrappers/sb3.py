@@ -34,12 +34,14 @@ Supported: SB3's on-policy algorithms that use ``OnPolicyAlgorithm.collect_rollo
 plain ``RolloutBuffer`` (``PPO`` and ``A2C``), with ``Box`` observations (vectors, or image
 stacks such as ``VecFrameStack`` + ``VecTransposeImage`` Atari frames) and any action space
 the dynamics model handles (the default models: ``Discrete`` actions, or 1-d ``Box`` actions
-with vector observations). Refused with one ``TypeError``/``ValueError`` when ``learn`` starts:
-off-policy algorithms (DQN, SAC, TD3, ...), recurrent policies and algorithms with their own
-rollout loop or buffer (sb3-contrib's ``RecurrentPPO``, ``MaskablePPO``), ``Dict`` or other
-non-``Box`` observations, ``VecNormalize`` with ``norm_obs=True`` (the dynamics model would
-chase a moving normalisation; ``norm_reward`` alone is fine), and spaces the default dynamics
-model cannot handle (pass ``dynamics_model=`` then).
+with vector observations, e.g. ``PPO("MlpPolicy", "HalfCheetah-v4")``), with or without
+``VecNormalize(norm_obs=..., norm_reward=...)`` (rl-zoo3's MuJoCo setting; see
+:class:`PomeCallback` for what the model then sees). Refused with one
+``TypeError``/``ValueError`` when ``learn`` starts: off-policy algorithms (DQN, SAC, TD3, ...),
+recurrent policies and algorithms with their own rollout loop or buffer (sb3-contrib's
+``RecurrentPPO``, ``MaskablePPO``), ``Dict`` or other non-``Box`` observations, and spaces the
+default dynamics model cannot handle (pass ``dynamics_model=`` then; for instance image
+frames under ``VecNormalize(norm_obs=True)``, which SB3 turns into ``float32`` frames).
 
 Needs ``stable-baselines3`` (``pip install -e ".[sb3]"``); ``import wrappers`` does not.
 """
@@ -74,6 +76,7 @@ try:
     from stable_baselines3.common.vec_env import (
         VecEnv,
         VecFrameStack,
+        VecNormalize,
         VecTransposeImage,
         unwrap_vec_normalize,
     )
@@ -115,11 +118,40 @@ class PomeCallback(BaseCallback):
     (:class:`wrappers.DynamicsModelTrainer`, Adam on ``c_T·L_T + L_r``), so each rollout's
     bonus comes from the model as it was before it saw that rollout.
 
+    What ``V``, ``T̂`` and ``r̂`` see is what SB3's learner sees: the observations SB3 stores in
+    its buffer (``s_t``), ``new_obs`` and ``infos[i]["terminal_observation"]`` (``s_{t+1}``),
+    the rewards the env returns (before SB3 folds ``γ·V(final obs)`` into truncated ones), and
+    for ``Box`` actions the executed action, ``clipped_actions`` (clipped to the action space,
+    or unscaled from ``[-1, 1]`` for a ``squash_output`` policy), not the unclipped sample SB3
+    stores in its buffer. Under ``VecNormalize(norm_obs=True, norm_reward=True)`` these are
+    the normalised observations (the terminal observation too: VecNormalize normalises it)
+    and the normalised rewards, and the model learns and predicts in that normalised space.
+
+    VecNormalize (in training mode) updates its running statistics at every step, so they
+    move during a rollout, and each observation is normalised with the statistics of the
+    step that produced it (each reward with the return std of its step). The callback uses
+    exactly what SB3 stored, so that ``target="model_free"`` equals SB3's GAE: ``V``, ``T̂``
+    and ``r̂`` see each step's observation as SB3 normalised it at that step, and within one
+    rollout the normalisation drifts slightly, as it does for SB3's own learner. ``s_t`` and
+    ``s_{t+1}`` were normalised with statistics one update apart, so ``T̂``'s error on a
+    transition (and ``ε_t``) can include that normalisation change, and a model trained on
+    one rollout meets the next in slightly moved units. On HalfCheetah-v4 (PPO's defaults,
+    2048-step rollouts) the change between consecutive steps was at most 0.012 σ per
+    dimension from the second rollout on (0.003 σ after the tenth), against a mean
+    ``‖s_{t+1} − s_t‖²`` of about 25; over a whole rollout the mean moved up to 0.95 σ in
+    the second rollout and up to 0.07 σ after the tenth. The first rollout starts from
+    VecNormalize's initial statistics and drifts far more. The drift is logged every rollout
+    (below); ``VecNormalize.training = False`` freezes it, for SB3's learner too.
+
     Logged to SB3's logger each rollout: ``pome/bonus_mean``, ``pome/bonus_abs_mean``,
     ``pome/discrepancy_median``, ``pome/alpha``, ``pome/model_loss`` (``L_T`` of the model
     that made the bonuses, on this rollout), ``pome/reward_model_loss`` (``L_r``, likewise),
     and ``pome/model_train_loss`` (the mean loss of this rollout's model update). Quantities
-    a target does not define are NaN.
+    a target does not define are NaN. Under ``VecNormalize(norm_obs=True)`` also the drift of
+    its observation statistics over the rollout, ``μ, σ²`` at its start against its end, in
+    units of the starting ``σ = sqrt(σ² + ε)``: ``pome/obs_norm_mean_shift``
+    (``max_d |μ_end − μ_start| / σ_start``) and ``pome/obs_norm_std_change``
+    (``max_d |σ_end / σ_start − 1|``); NaN without it.
 
     Args:
         alpha: the bonus coefficient ``α >= 0``.
@@ -148,6 +180,8 @@ class PomeCallback(BaseCallback):
         last_rollout: the :class:`wrappers.Rollout` it was computed from: raw rewards, true
             next observations, terminated and truncated (or ``None``).
         rollouts: how many rollouts this callback has rewritten.
+        last_obs_norm_drift: ``{"mean_shift": ..., "std_change": ...}`` of the latest rollout
+            (as logged), or ``None`` without ``VecNormalize(norm_obs=True)``.
         dynamics_model: the dynamics model (``None`` before ``learn`` and for
             ``"model_free"``).
 
@@ -214,6 +248,9 @@ class PomeCallback(BaseCallback):
         self.last_result: PomeResult | None = None
         self.last_rollout: Rollout | None = None
         self.rollouts = 0
+        self.last_obs_norm_drift: dict[str, float] | None = None
+        self._vec_normalize: VecNormalize | None = None
+        self._obs_stats_start: tuple[np.ndarray, np.ndarray] | None = None
         self._pending_trainer: dict[str, Any] | None = None
         self._spaces: tuple[spaces.Space, spaces.Space] | None = None
         self._t = 0
@@ -254,12 +291,9 @@ class PomeCallback(BaseCallback):
             )
         env = algo.get_env()
         normalize = None if env is None else unwrap_vec_normalize(env)
-        if normalize is not None and normalize.norm_obs:
-            raise ValueError(
-                "PomeCallback does not support VecNormalize(norm_obs=True): the dynamics model "
-                "would have to predict observations under a moving normalisation; use "
-                "norm_obs=False (norm_reward is fine)"
-            )
+        # VecNormalize(norm_obs=True): the callback records what SB3 stores (normalised obs,
+        # rewards as the env returns them), and only reads the statistics to log their drift.
+        self._vec_normalize = normalize if normalize is not None and normalize.norm_obs else None
         if self._spaces is not None and self._spaces != (obs_space, action_space):
             raise ValueError(
                 "this PomeCallback's dynamics model was built for other spaces "
@@ -289,6 +323,7 @@ class PomeCallback(BaseCallback):
         self._forced = np.zeros((k, n), dtype=bool)
         self._final_obs: dict[tuple[int, int], np.ndarray] = {}
         self._t = 0
+        self._obs_stats_start = self._obs_stats()
 
     def _on_step(self) -> bool:
         """Records step ``t``: called after ``env.step``, before SB3 bootstraps truncations
@@ -351,6 +386,7 @@ class PomeCallback(BaseCallback):
         buffer.advantages = advantages.reshape(buffer.advantages.shape).copy()
         buffer.returns = (buffer.advantages + buffer.values).astype(np.float32)
         self.last_result, self.last_rollout = result, rollout
+        self.last_obs_norm_drift = self._obs_norm_drift()
         self.rollouts += 1
 
         if self.trainer is not None:
@@ -511,6 +547,25 @@ class PomeCallback(BaseCallback):
             forced=dev(self._forced),
         )
 
+    def _obs_stats(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """A copy of VecNormalize's observation mean and ``σ = sqrt(var + ε)``, or ``None``."""
+        normalize = self._vec_normalize
+        if normalize is None:
+            return None
+        rms = normalize.obs_rms
+        return np.array(rms.mean, copy=True), np.sqrt(rms.var + normalize.epsilon)
+
+    def _obs_norm_drift(self) -> dict[str, float] | None:
+        """How far VecNormalize's observation statistics moved during this rollout."""
+        start, end = self._obs_stats_start, self._obs_stats()
+        if start is None or end is None:
+            return None
+        (mean0, std0), (mean1, std1) = start, end
+        return {
+            "mean_shift": float(np.max(np.abs(mean1 - mean0) / std0)),
+            "std_change": float(np.max(np.abs(std1 / std0 - 1.0))),
+        }
+
     def _values_np(self, obs: np.ndarray) -> np.ndarray:
         """``V`` of a batch of raw observations, converted as SB3 does (``obs_to_tensor``)."""
         policy = self.model.policy
@@ -531,6 +586,9 @@ class PomeCallback(BaseCallback):
         record("pome/model_loss", float(result.model_loss))
         record("pome/reward_model_loss", float(result.reward_model_loss))
         record("pome/model_train_loss", float(result.model_train_loss))
+        drift = self.last_obs_norm_drift or {}
+        record("pome/obs_norm_mean_shift", drift.get("mean_shift", float("nan")))
+        record("pome/obs_norm_std_change", drift.get("std_change", float("nan")))
 
 
 # --------------------------------------------------------------------------- Atari envs

@@ -218,11 +218,26 @@ def make_envs(
         kwargs["max_episode_steps"] = env_cfg.max_episode_steps
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
-    base = gym.make_vec(
-        spec.name,
-        num_envs=env_cfg.num_envs,
-        vectorization_mode=env_cfg.vectorization,
-        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
-        **kwargs,
-    )
+    try:
+        base = gym.make_vec(
+            spec.name,
+            num_envs=env_cfg.num_envs,
+            vectorization_mode=env_cfg.vectorization,
+            vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+            **kwargs,
+        )
+    except gym.error.DependencyNotInstalled as exc:
+        raise UserError(_missing_dependency(spec.name, exc)) from None
     return EpisodeStatistics(base), spec
+
+
+def _missing_dependency(env_id: str, exc: Exception) -> str:
+    """One line for a Gymnasium env whose simulator is not installed."""
+    import gymnasium as gym
+
+    entry = str(gym.spec(env_id).entry_point)
+    if "mujoco" in entry:
+        return (f"{env_id} needs MuJoCo: pip install -e \".[mujoco]\" (in the pome checkout), "
+                "which installs Gymnasium's MuJoCo envs and the simulator")
+    first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return f"{env_id} cannot be built: {first}"

@@ -1,7 +1,10 @@
-"""Actor-critic networks: Nature CNN for frames, a small CNN for MinAtar grids, an MLP.
+"""Actor-critic networks: Nature CNN for frames, a small CNN for MinAtar grids, MLPs.
 
-Each agent maps float observations in their own units to ``(logits, value)`` with
-``forward``; ``get_value`` is the critic alone (the POME wrapper's ``value_fn``).
+Each agent maps float observations in their own units to ``(policy parameters, value)`` with
+``forward``; ``get_value`` is the critic alone (the POME wrapper's ``value_fn``). The policy
+parameters are the logits of a categorical policy (``Discrete`` actions), or ``[μ, log σ]`` of
+a diagonal Gaussian (1-d ``Box`` actions): :attr:`ActorCritic.distribution` says which
+(:mod:`pome_cli.learning.distributions`).
 """
 
 from __future__ import annotations
@@ -14,9 +17,14 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from pome_cli.learning.distributions import (
+    CATEGORICAL,
+    DIAGONAL_GAUSSIAN,
+    PolicyDistribution,
+)
 from wrappers.tensor_layout import convolution_input
 
-__all__ = ["ActorCritic", "build_agent", "layer_init"]
+__all__ = ["ActorCritic", "GaussianActor", "build_agent", "layer_init"]
 
 
 def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Module:
@@ -38,6 +46,20 @@ class InputScaledConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self._conv_forward(x, self.weight / self.input_scale, self.bias)
+
+
+class GaussianActor(nn.Module):
+    """A diagonal Gaussian policy head: ``μ = body(h)`` and a state-independent ``log σ``
+    parameter (initialised to 0, as in ppo2 and CleanRL); outputs ``[μ, log σ]``, ``(B, 2D)``."""
+
+    def __init__(self, body: nn.Module, action_dim: int) -> None:
+        super().__init__()
+        self.body = body
+        self.log_std = nn.Parameter(torch.zeros(action_dim))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        mean = self.body(h)
+        return torch.cat([mean, self.log_std.expand_as(mean)], dim=-1)
 
 
 class ActorCritic(nn.Module):
@@ -62,8 +84,11 @@ class ActorCritic(nn.Module):
         *,
         channels_last_input: bool = False,
         fp32_start: int = 0,
+        distribution: PolicyDistribution = CATEGORICAL,
     ) -> None:
         super().__init__()
+        self.distribution = distribution
+        """The policy's distribution family over the parameters ``forward`` returns."""
         self.trunk = trunk
         self.actor = actor
         self.critic = critic
@@ -98,7 +123,8 @@ class ActorCritic(nn.Module):
         return x
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Policy logits ``(B, A)`` and values ``(B,)``, float32."""
+        """Policy parameters ``(B, P)`` (logits, or ``[μ, log σ]``) and values ``(B,)``,
+        float32."""
         h = self._features(obs)
         with torch.autocast(h.device.type, enabled=False):
             return self.actor(h), self.critic(h).squeeze(-1)
@@ -151,25 +177,61 @@ def _minatar_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
     )
 
 
-def _mlp(obs_dim: int, num_actions: int, hidden: int = 64) -> ActorCritic:
-    def body(out: int, std: float) -> nn.Sequential:
-        return nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(hidden, out), std=std),
-        )
+def _mlp_body(obs_dim: int, out: int, std: float, hidden: int = 64) -> nn.Sequential:
+    """64-64 tanh with orthogonal initialisation (√2), the output layer's gain ``std``."""
+    return nn.Sequential(
+        layer_init(nn.Linear(obs_dim, hidden)),
+        nn.Tanh(),
+        layer_init(nn.Linear(hidden, hidden)),
+        nn.Tanh(),
+        layer_init(nn.Linear(hidden, out), std=std),
+    )
 
-    return ActorCritic(nn.Identity(), body(num_actions, 0.01), body(1, 1.0))
+
+def _mlp(obs_dim: int, num_actions: int) -> ActorCritic:
+    return ActorCritic(nn.Identity(), _mlp_body(obs_dim, num_actions, 0.01),
+                       _mlp_body(obs_dim, 1, 1.0))
+
+
+def _gaussian_mlp(obs_dim: int, action_dim: int) -> ActorCritic:
+    """Separate actor and critic MLPs (ppo2's and CleanRL's MuJoCo network): the actor's mean
+    head at gain 0.01, the critic's at 1, a state-independent ``log σ``."""
+    actor = GaussianActor(_mlp_body(obs_dim, action_dim, 0.01), action_dim)
+    return ActorCritic(nn.Identity(), actor, _mlp_body(obs_dim, 1, 1.0),
+                       distribution=DIAGONAL_GAUSSIAN)
+
+
+def check_box_actions(observation_space: spaces.Space, action_space: spaces.Box) -> None:
+    """Raises ``ValueError`` (one line) for a ``Box`` action space the learner cannot drive."""
+    if len(action_space.shape) != 1:
+        raise ValueError(
+            f"the learner supports 1-d Box actions only, got shape {action_space.shape}"
+        )
+    if not (np.isfinite(action_space.low).all() and np.isfinite(action_space.high).all()):
+        unbounded = int((~np.isfinite(action_space.low) | ~np.isfinite(action_space.high)).sum())
+        raise ValueError(
+            "the learner needs a bounded Box action space (it clips the Gaussian's samples "
+            f"to the bounds), got {unbounded} of {action_space.shape[0]} dimensions with an "
+            "infinite (inf) bound"
+        )
+    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
+        shape = getattr(observation_space, "shape", None)
+        raise ValueError(
+            "Box actions are supported with 1-d Box observations only, got "
+            f"{type(observation_space).__name__} observations of shape {shape}"
+        )
 
 
 def build_agent(observation_space: spaces.Space, action_space: spaces.Space) -> ActorCritic:
-    """The network for a pair of single-env spaces (Discrete actions only)."""
+    """The network for a pair of single-env spaces: ``Discrete`` actions (a CNN for frames
+    and grids, an MLP for vectors), or 1-d bounded ``Box`` actions with vector observations
+    (a Gaussian MLP)."""
+    if isinstance(action_space, spaces.Box):
+        check_box_actions(observation_space, action_space)
+        return _gaussian_mlp(observation_space.shape[0], action_space.shape[0])
     if not isinstance(action_space, spaces.Discrete):
         raise ValueError(
-            f"the learner supports Discrete action spaces only, got {action_space} "
-            "(the POME wrapper itself also handles Box actions, in a learner of your own)"
+            f"the learner supports Discrete and 1-d Box action spaces, got {action_space}"
         )
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"the learner supports Box observations only, got {observation_space}")

@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from pome_cli.envs.factory import make_envs
+from pome_cli.envs.normalization import RolloutNormalization
 from pome_cli.learning.agents import build_agent
-from pome_cli.learning.sampling import sample_actions
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.errors import UserError
@@ -147,6 +147,7 @@ def evaluate_checkpoint(
     if video_frames is not None and spec.family == "atari":
         screen, _ = make_envs(dataclasses.replace(env_cfg, num_envs=1), atari_screen=True)
     try:
+        envs = _normalized(envs, cfg, state, checkpoint)
         agent = build_agent(envs.single_observation_space, envs.single_action_space)
         try:
             agent.load_state_dict(state["agent"])
@@ -180,12 +181,15 @@ def evaluate_checkpoint(
                    else _frame(spec.family, obs, envs))
         while (done_count < quota).any():
             with torch.no_grad():
-                logits, _ = agent(torch.from_numpy(obs).to(device))
+                params, _ = agent(torch.from_numpy(obs).to(device))
                 if deterministic:
-                    actions = logits.argmax(-1)
+                    actions = agent.distribution.mode(params)
                 else:
-                    actions, _ = sample_actions(logits, generator)
+                    actions, _ = agent.distribution.sample(params, generator)
             actions_np = actions.cpu().numpy()
+            if agent.distribution.continuous:  # the env gets the action within its bounds
+                space = envs.single_action_space
+                actions_np = np.clip(actions_np, space.low, space.high)
             obs, _, _, _, info = envs.step(actions_np)
             if recording and screen is not None:
                 screen_obs, *_, screen_info = screen.step(actions_np[:1])
@@ -227,6 +231,24 @@ def evaluate_checkpoint(
         seed=seed,
         video_game=video_game,
     )
+
+
+def _normalized(envs: Any, cfg: Any, state: dict[str, Any], checkpoint: Path) -> Any:
+    """The envs under the training run's observation normalisation, its statistics frozen
+    (fresh statistics at evaluation would feed the policy other inputs than it learned on)."""
+    if not cfg.env.normalize_obs:
+        return envs
+    saved = state.get("normalization")
+    if saved is None:
+        raise UserError(
+            f"checkpoint {checkpoint} holds no normalisation statistics, but its config "
+            "normalises observations"
+        )
+    normalized = RolloutNormalization(envs, gamma=cfg.ppo.gamma, normalize_obs=True,
+                                      normalize_reward=False, obs_clip=cfg.env.obs_clip,
+                                      frozen=True)
+    normalized.load_state_dict(saved)
+    return normalized
 
 
 def _needs_render(env_id: str) -> bool:

@@ -43,12 +43,12 @@ from torch import nn
 from pome_cli import __version__
 from pome_cli.envs import env_state
 from pome_cli.envs.factory import make_envs
+from pome_cli.envs.normalization import RolloutNormalization
 from pome_cli.learning.agents import ActorCritic, build_agent
 from pome_cli.learning.episodes import EpisodeStats
 from pome_cli.learning.minibatch import MinibatchGather
 from pome_cli.learning.ppo_loss import PPOLoss, ppo_loss
 from pome_cli.learning.rollout import RolloutBuffers
-from pome_cli.learning.sampling import sample_actions
 from pome_cli.learning.timing import PhaseTimer, StepRate
 from pome_cli.learning.transfer import StepTransfer
 from pome_cli.runs import config as config_mod
@@ -126,6 +126,10 @@ class Trainer:
         self.compile_mode = resolve_compile(cfg.compile, self.device)
         self.seeds = SeedPlan(cfg.seed)
         self.raw_envs, self.spec = make_envs(cfg.env)
+        self.normalizer: RolloutNormalization | None = None
+        """Observation normalisation and reward scaling (``env.normalize_obs``,
+        ``env.normalize_reward``), over the raw envs and under the POME wrapper."""
+        self._normalizer_state: dict[str, Any] | None = None
         single_obs = self.raw_envs.single_observation_space
         single_act = self.raw_envs.single_action_space
         # The agent and the wrapper's default model refuse spaces they cannot handle.
@@ -137,6 +141,15 @@ class Trainer:
             self.agent: ActorCritic = agent.to(self.device)
             if cfg.channels_last and len(single_obs.shape) == 3:
                 self.agent.use_channels_last()
+            if cfg.env.normalize_obs or cfg.env.normalize_reward:
+                self.normalizer = RolloutNormalization(
+                    self.raw_envs,
+                    gamma=cfg.ppo.gamma,
+                    normalize_obs=cfg.env.normalize_obs,
+                    normalize_reward=cfg.env.normalize_reward,
+                    obs_clip=cfg.env.obs_clip,
+                    reward_clip=cfg.env.reward_clip,
+                )
             self.precision = resolve_precision(cfg.precision, self.device)
             self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
             self.agent_parameters = list(self.agent.parameters())
@@ -164,11 +177,22 @@ class Trainer:
         self.obs_memory_format = (
             self.agent.memory_format if frames_first else torch.contiguous_format
         )
+        self.distribution = self.agent.distribution
+        continuous = self.distribution.continuous
+        self.action_shape: tuple[int, ...] = tuple(single_act.shape) if continuous else ()
+        self.action_dtype = torch.float32 if continuous else torch.long
+        self.action_bounds = (
+            (single_act.low.astype(np.float32), single_act.high.astype(np.float32))
+            if continuous else None
+        )
+        """A Box action space's bounds: the envs get the Gaussian's samples clipped to them."""
         self.transfer = StepTransfer(
             tuple(single_obs.shape),
             torch.from_numpy(np.zeros(0, single_obs.dtype)).dtype,
             cfg.env.num_envs,
             self.device,
+            action_shape=self.action_shape,
+            action_dtype=self.action_dtype,
         )
         self.gather = MinibatchGather(self.autocast_dtype or torch.float32)
         self.policy: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] = self.agent
@@ -183,7 +207,7 @@ class Trainer:
         """The POME wrapper over the raw envs, as the config says."""
         pome = cfg.pome
         return PomeVectorWrapper(
-            self.raw_envs,
+            self.normalizer if self.normalizer is not None else self.raw_envs,
             self.value_fn,
             num_steps=cfg.ppo.num_steps,
             gamma=cfg.ppo.gamma,
@@ -215,18 +239,28 @@ class Trainer:
     # ----------------------------------------------------------------------- summary
     def summary(self) -> str:
         """One line: env, observation shape, actions, parameters."""
-        obs = self.raw_envs.single_observation_space
+        obs = self.envs.single_observation_space
         act = self.raw_envs.single_action_space
         model = self.envs.dynamics_model
         model_params = 0 if model is None else sum(p.numel() for p in model.parameters())
         agent_params = sum(p.numel() for p in self.agent.parameters())
         return (
             f"env {self.spec.display} ({self.spec.family}, {self.cfg.env.num_envs} envs) | "
-            f"obs {tuple(obs.shape)} {obs.dtype} | actions {act.n} | "
-            f"agent {agent_params:,} params | dynamics model {model_params:,} params | "
-            f"target {self.cfg.pome.target} | device {self.device} {self.precision}"
+            f"obs {tuple(obs.shape)} {obs.dtype} | actions {self._actions_text(act)} | "
+            f"agent {agent_params:,} params | dynamics model {model_params:,} params"
+            + ("" if self.normalizer is None else " | normalised "
+               + " and ".join(name for name, on in (("obs", self.cfg.env.normalize_obs),
+                                                    ("rewards", self.cfg.env.normalize_reward))
+                              if on))
+            + f" | target {self.cfg.pome.target} | device {self.device} {self.precision}"
             + ("" if self.compile_mode == "none" else f" | compile {self.compile_mode}")
         )
+
+    @staticmethod
+    def _actions_text(space: Any) -> str:
+        if hasattr(space, "n"):
+            return str(int(space.n))
+        return f"Box{tuple(space.shape)} [{float(space.low.min()):g}, {float(space.high.max()):g}]"
 
     # ------------------------------------------------------------------ checkpointing
     def _rng_state(self) -> dict[str, Any]:
@@ -247,6 +281,7 @@ class Trainer:
             "rng": rng if rng is not None else self._rng_state(),
             "env": self.spec.__dict__,
             "env_state": self.env_state,
+            "normalization": None if self.normalizer is None else self.normalizer.state_dict(),
             "pome_version": __version__,
         }
 
@@ -258,6 +293,11 @@ class Trainer:
         self.global_step = int(state["global_step"])
         self.iteration = int(state["iteration"])
         self.env_state = state.get("env_state")
+        if self.normalizer is not None:
+            saved = state.get("normalization")
+            if saved is None:
+                raise ValueError("the checkpoint holds no normalisation statistics")
+            self._normalizer_state = saved
         rng = state.get("rng", {})
         if "action" in rng:
             self.action_generator.set_state(rng["action"])
@@ -339,6 +379,12 @@ class Trainer:
             if collected is None:  # stopped during the rollout: it is dropped
                 return self._interrupt(layout, rng_at_start)
             next_obs, last_info = collected
+            if self.normalizer is not None:
+                # The rollout's advantages and model training are done: fold its raw
+                # observations and returns into the statistics, and start the next rollout
+                # from the current observations normalised with the new ones.
+                next_obs = self.normalizer.end_rollout()
+                self.envs.continue_from(next_obs)
             self.env_state = env_state.capture(self.raw_envs, next_obs)
             self.global_step += self.cfg.batch_size
             rollout = self._advantages(last_info)
@@ -357,7 +403,16 @@ class Trainer:
     def _start_envs(self) -> np.ndarray:
         """The observations the next rollout starts from: the saved games in progress where
         the envs could give their state (:mod:`pome_cli.envs.env_state`), else new games."""
+        normalization = self._normalizer_state
+        if normalization is None and self.normalizer is not None and self.iteration > 0:
+            normalization = self.normalizer.state_dict()  # a second train() in this process
         next_obs, _ = self.envs.reset(seed=self.seeds.env_reset_seed(self.iteration))
+        if self.normalizer is not None and normalization is not None:
+            # The statistics as saved (the reset's observations are no rollout's).
+            self.normalizer.load_state_dict(normalization)
+            self._normalizer_state = None
+            next_obs = self.normalizer.normalise(self.normalizer.last_raw_obs)
+            self.envs.continue_from(next_obs)
         if self.env_state is not None:
             next_obs = env_state.restore(self.raw_envs, self.env_state)
             self.envs.continue_from(next_obs)
@@ -370,10 +425,19 @@ class Trainer:
             self.cfg.ppo.num_steps,
             self.cfg.env.num_envs,
             self.raw_envs.single_observation_space,
-            int(self.raw_envs.single_action_space.n),
+            self.policy_size,
             self.device,
             obs_memory_format=self.obs_memory_format,
+            action_shape=self.action_shape,
+            action_dtype=self.action_dtype,
         )
+
+    @property
+    def policy_size(self) -> int:
+        """The length of the policy's parameter vector: ``A`` logits, or ``2D`` for a
+        Gaussian over ``D`` action dimensions."""
+        act = self.raw_envs.single_action_space
+        return 2 * int(act.shape[0]) if self.distribution.continuous else int(act.n)
 
     def _collect_rollout(
         self,
@@ -405,9 +469,13 @@ class Trainer:
 
     def _act(self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers) -> np.ndarray:
         """Samples the policy at ``next_obs`` into step ``step`` of ``buffers``, hands its
-        values ``V(s)`` to the wrapper, and returns the actions for the envs."""
+        values ``V(s)`` to the wrapper, and returns the actions for the envs: Gaussian samples
+        clipped to the action bounds (the buffer keeps them as drawn, for the ratio; the
+        wrapper records, and its dynamics model sees, the clipped action the env executes)."""
         actions, values = self._sample(next_obs, step, buffers)
         self.envs.provide_values(values)
+        if self.action_bounds is not None:
+            actions = np.clip(actions, *self.action_bounds)
         return actions
 
     def _sample(
@@ -424,7 +492,7 @@ class Trainer:
             self._mark_cudagraph_step()
             logits, value = self.policy(obs)
             logits = logits.float()
-            action, logprob = sample_actions(logits, self.action_generator)
+            action, logprob = self.distribution.sample(logits, self.action_generator)
         buffers.actions[step] = action
         buffers.logprobs[step] = logprob
         buffers.logits[step] = logits
@@ -525,6 +593,7 @@ class Trainer:
             kl_coef=ppo.kl_coef,
             norm_adv=ppo.norm_adv,
             clip_vloss=ppo.clip_vloss,
+            distribution=self.distribution,
         )
 
     def _update(
@@ -546,9 +615,14 @@ class Trainer:
 
         sources = {
             "obs": buffers.obs.reshape(batch, *buffers.obs.shape[2:]),
-            "actions": buffers.actions.reshape(batch),
+            "actions": buffers.actions.reshape(batch, *self.action_shape),
             "logprobs": buffers.logprobs.reshape(batch),
-            "old_log_policy": torch.log_softmax(buffers.logits.reshape(batch, -1), dim=-1),
+            # The rollout policy's parameters for the KL term: log π_old of a categorical
+            # policy, a Gaussian's [μ, log σ] as they were.
+            "old_log_policy": (
+                buffers.logits.reshape(batch, -1) if self.distribution.continuous
+                else torch.log_softmax(buffers.logits.reshape(batch, -1), dim=-1)
+            ),
             "advantages": to_device("advantages"),
             "returns": to_device("returns"),
             "values": to_device("values"),

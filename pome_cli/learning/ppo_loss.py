@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pome_cli.learning.distributions import CATEGORICAL, PolicyDistribution
 from wrappers import pome_math
 
 __all__ = ["PPOLoss", "ppo_loss", "weighted_mean"]
@@ -59,15 +60,19 @@ def ppo_loss(
     kl_coef: float = 0.0,
     norm_adv: bool = True,
     clip_vloss: bool = False,
+    distribution: PolicyDistribution = CATEGORICAL,
 ) -> PPOLoss:
     """The PPO loss of one minibatch, in float32.
 
     Args:
-        logits: ``(B, A)`` policy logits of the current parameters.
+        logits: ``(B, P)`` the policy's parameters under the current weights: logits, or
+            ``[μ, log σ]`` of a Gaussian (``distribution``).
         new_values: ``(B,)`` ``V_φ(s_t)`` of the current parameters.
-        actions: ``(B,)`` the actions taken.
+        actions: ``(B,)`` the actions taken (``(B, D)`` Gaussian samples, as drawn).
         old_logprobs: ``(B,)`` ``log π_old(a_t|s_t)`` from the rollout.
-        old_log_policy: ``(B, A)`` ``log π_old(·|s_t)`` from the rollout (for the KL term).
+        old_log_policy: ``(B, P)`` the rollout policy's parameters (for the KL term):
+            ``log π_old(·|s_t)`` or its logits for a categorical policy, ``[μ, log σ]`` for a
+            Gaussian.
         advantages: ``(B,)`` ``Â_t`` (POME's or GAE's).
         returns: ``(B,)`` ``Â_t + V_t``, the regression target of ``L_v``.
         old_values: ``(B,)`` ``V_t`` from the rollout (for ppo2's value clipping).
@@ -80,12 +85,12 @@ def ppo_loss(
         kl_coef: ``β``.
         norm_adv: normalise the advantages over the minibatch's valid samples.
         clip_vloss: ppo2's clipped value loss instead of the paper's ``L_v``.
+        distribution: the policy's family (:mod:`pome_cli.learning.distributions`).
     """
     logits, new_values = logits.float(), new_values.float()
     w = valid.float()
-    log_policy = torch.log_softmax(logits, dim=-1)
-    newlogprob = log_policy.gather(1, actions.long()[:, None]).squeeze(1)
-    entropy = weighted_mean(-(log_policy.exp() * log_policy).sum(-1), w)
+    newlogprob = distribution.log_prob(logits, actions)
+    entropy = weighted_mean(distribution.entropy(logits), w)
     logratio = newlogprob - old_logprobs
     ratio = logratio.exp()
 
@@ -115,7 +120,7 @@ def ppo_loss(
         value_loss = pome_math.value_loss(new_values, returns, w)
 
     # β·KL[π_old(·|s) || π_θ(·|s)].
-    kl = weighted_mean((old_log_policy.exp() * (old_log_policy - log_policy)).sum(-1), w)
+    kl = weighted_mean(distribution.kl(old_log_policy, logits), w)
     loss = policy_loss - ent_coef * entropy + vf_coef * value_loss
     if kl_coef > 0:
         loss = loss + kl_coef * kl

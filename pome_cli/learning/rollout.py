@@ -14,8 +14,10 @@ __all__ = ["RolloutBuffers"]
 
 @dataclass
 class RolloutBuffers:
-    """Observations, actions, their log-probabilities and the policy's logits at each step,
-    shaped ``(num_steps, num_envs, ...)`` and kept on the learner's device."""
+    """Observations, actions, their log-probabilities and the policy's parameters (logits, or
+    a Gaussian's ``[μ, log σ]``) at each step, shaped ``(num_steps, num_envs, ...)`` and kept
+    on the learner's device. Gaussian actions are stored as drawn, before the clip to the
+    action bounds (the ratio needs the log-probability of the drawn action)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -32,8 +34,14 @@ class RolloutBuffers:
         device: torch.device,
         *,
         obs_memory_format: torch.memory_format = torch.contiguous_format,
+        action_shape: tuple[int, ...] = (),
+        action_dtype: torch.dtype = torch.long,
     ) -> RolloutBuffers:
         """Buffers for ``num_steps`` steps of ``num_envs`` envs, observations in their dtype.
+
+        ``num_actions``: the size of the policy's parameter vector (the logits; ``2D`` for a
+        Gaussian over ``D`` dimensions). ``action_shape`` and ``action_dtype``: one env's
+        action (``()`` and long for ``Discrete``, ``(D,)`` and float32 for ``Box``).
 
         ``obs_memory_format=torch.channels_last`` (frames ``(C, H, W)``): the observations
         are stored channels-last, ``(num_steps, num_envs, H, W, C)`` in memory, viewed as
@@ -52,7 +60,7 @@ class RolloutBuffers:
             obs = torch.zeros((*shape, *obs_shape), dtype=obs_dtype, device=device)
         return cls(
             obs=obs,
-            actions=torch.zeros(shape, dtype=torch.long, device=device),
+            actions=torch.zeros((*shape, *action_shape), dtype=action_dtype, device=device),
             logprobs=torch.zeros(shape, device=device),
             logits=torch.zeros((*shape, num_actions), device=device),
         )

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from pome_cli.learning.distributions import CATEGORICAL
+
 __all__ = ["sample_actions"]
 
 
@@ -15,8 +17,4 @@ def sample_actions(
     ``argmax(logits + G)`` with ``G = −log(−log U)``, ``U ~ Uniform(0, 1)`` drawn from
     ``generator`` on the logits' device, is a sample of ``softmax(logits)``.
     """
-    u = torch.rand(logits.shape, generator=generator, device=logits.device)
-    u = u.clamp_(min=torch.finfo(u.dtype).tiny)
-    actions = torch.argmax(logits - torch.log(-torch.log(u)), dim=-1)
-    logprobs = torch.log_softmax(logits, dim=-1).gather(1, actions[:, None]).squeeze(1)
-    return actions, logprobs
+    return CATEGORICAL.sample(logits, generator)

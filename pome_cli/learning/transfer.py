@@ -26,7 +26,8 @@ class StepTransfer:
 
     def __init__(
         self, obs_shape: tuple[int, ...], obs_dtype: torch.dtype, num_envs: int,
-        device: torch.device,
+        device: torch.device, *, action_shape: tuple[int, ...] = (),
+        action_dtype: torch.dtype = torch.long,
     ) -> None:
         self.device = device
         self.pinned = device.type == "cuda"
@@ -34,7 +35,8 @@ class StepTransfer:
         """Device→host copies so far (one per env step; tests count them)."""
         if self.pinned:
             self._obs = torch.empty((num_envs, *obs_shape), dtype=obs_dtype, pin_memory=True)
-            self._actions = torch.empty(num_envs, dtype=torch.long, pin_memory=True)
+            self._actions = torch.empty((num_envs, *action_shape), dtype=action_dtype,
+                                        pin_memory=True)
             self._values = torch.empty(num_envs, dtype=torch.float32, pin_memory=True)
 
     def upload(self, obs: np.ndarray, dst: torch.Tensor) -> torch.Tensor:

@@ -94,6 +94,15 @@ class EnvConfig:
     """Gymnasium envs: override the env's time limit (agent steps)."""
     vectorization: str = "sync"
     """Gymnasium envs: 'sync' (one process) or 'async' (a process per env)."""
+    normalize_obs: bool = False
+    """Vector observations: normalise by their running mean and variance (ppo2's VecNormalize),
+    the statistics updated between rollouts."""
+    normalize_reward: bool = False
+    """Scale rewards by the running std of the discounted return (ppo2's VecNormalize)."""
+    obs_clip: float = 10.0
+    """Clip normalised observations to ±this."""
+    reward_clip: float = 10.0
+    """Clip scaled rewards to ±this."""
 
     def __post_init__(self) -> None:
         # One id per game, whatever spelling was given: config.yaml, the checkpoints, `config
@@ -257,6 +266,8 @@ def _validate(cfg: Config) -> None:
 
     env, ppo, pome = cfg.env, cfg.ppo, cfg.pome
     need(env.num_envs >= 1, f"env.num_envs must be >= 1, got {env.num_envs}")
+    need(env.obs_clip > 0, f"env.obs_clip must be > 0, got {env.obs_clip}")
+    need(env.reward_clip > 0, f"env.reward_clip must be > 0, got {env.reward_clip}")
     need(env.max_episode_frames is None or env.max_episode_frames >= 1,
          f"env.max_episode_frames must be >= 1 or null, got {env.max_episode_frames}")
     need(ppo.num_steps >= 1, f"ppo.num_steps must be >= 1, got {ppo.num_steps}")

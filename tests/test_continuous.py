@@ -1,0 +1,245 @@
+"""Continuous control through the learner: Gaussian actions clipped for the env only,
+observation normalisation and reward scaling with one set of statistics per rollout, saved,
+resumed and used by ``pome eval``; the MuJoCo presets; bad input in one line."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.wrappers.utils import RunningMeanStd
+
+from pome_cli.envs.normalization import RolloutNormalization
+from pome_cli.learning.learner import Trainer
+from pome_cli.runs import config as config_mod
+from pome_cli.runs.checkpoint import load_checkpoint, save_checkpoint
+from pome_cli.runs.run_dir import create_run_dir
+from pome_cli.runs.run_logger import RunLogger
+from tests.helpers import pome_in_process
+from tests.test_resume_state import stable
+
+PENDULUM = ["env.id=Pendulum-v1", "env.max_episode_steps=50",
+            "ppo.num_steps=32", "ppo.num_minibatches=4", "ppo.update_epochs=2",
+            "pome.model_epochs=2", "pome.model_minibatches=4"]
+"""The mujoco-pome protocol at toy scale on a classic-control Box env."""
+
+
+def pendulum_cfg(iterations: int, num_envs: int = 2) -> config_mod.Config:
+    return config_mod.resolve("mujoco-pome", [
+        *PENDULUM, f"env.num_envs={num_envs}", f"ppo.total_timesteps={32 * num_envs * iterations}"])
+
+
+def train(trainer: Trainer, run_dir: Path, rows: list[dict[str, Any]] | None = None,
+          max_iterations: int | None = None, resume_step: int | None = None) -> None:
+    logger = RunLogger(run_dir, config=config_mod.to_dict(trainer.cfg), run_name=run_dir.name,
+                       tensorboard=False, resume_step=resume_step)
+    try:
+        trainer.train(run_dir, logger, max_iterations=max_iterations,
+                      on_iteration=None if rows is None else lambda m: rows.append(stable(m)),
+                      recent_scores=logger.recent_scores())
+    finally:
+        logger.close()
+
+
+# ------------------------------------------------------------------------ actions
+def test_the_buffer_keeps_the_drawn_action_and_the_env_gets_it_clipped() -> None:
+    trainer = Trainer(pendulum_cfg(1, num_envs=16))
+    try:
+        with torch.no_grad():  # σ = 3: half the draws fall outside Pendulum's [-2, 2]
+            trainer.agent.actor.log_std.fill_(math.log(3.0))
+        obs, _ = trainer.envs.reset(seed=0)
+        buffers = trainer._new_buffers()
+        sent = trainer._act(obs, 0, buffers)
+        drawn = buffers.actions[0].numpy()
+        assert drawn.shape == (16, 1) and sent.shape == (16, 1)
+        assert (np.abs(drawn) > 2).any() and (np.abs(sent) <= 2).all()
+        np.testing.assert_array_equal(sent, np.clip(drawn, -2, 2))
+        # The stored log-probability is that of the drawn action, under the stored policy.
+        logprob = trainer.distribution.log_prob(buffers.logits[0], buffers.actions[0])
+        torch.testing.assert_close(buffers.logprobs[0], logprob)
+        # The wrapper records (and its dynamics model sees) what the env executed.
+        trainer.envs.step(sent)
+        np.testing.assert_array_equal(trainer.envs._actions[0], sent)
+    finally:
+        trainer.close()
+
+
+# ------------------------------------------------------------------ normalisation
+def test_one_set_of_statistics_per_rollout_and_ppo2_s_update() -> None:
+    envs = gym.make_vec("Pendulum-v1", num_envs=2, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP,
+                                       }, max_episode_steps=5)
+    norm = RolloutNormalization(envs, gamma=0.9, obs_clip=10.0, reward_clip=10.0)
+    raw_obs, returns = [], np.zeros(2)
+    reference_returns = []
+    obs, _ = norm.reset(seed=0)
+    raw_obs.append(norm.last_raw_obs.copy())
+    for _rollout in range(3):
+        mean, var = norm.obs_rms.mean.copy(), norm.obs_rms.var.copy()
+        ret_var = float(norm.return_rms.var)
+        for _ in range(7):
+            obs, reward, term, trunc, info = norm.step(norm.action_space.sample())
+            raw = norm.last_raw_obs
+            raw_obs.append(raw.copy())
+            # Every observation of the rollout, final ones included, with the same statistics.
+            expected = np.clip((raw - mean) / np.sqrt(var + 1e-8), -10, 10)
+            np.testing.assert_allclose(obs, expected, rtol=1e-5, atol=1e-6)
+            if "final_obs" in info:
+                for i in np.flatnonzero(info["_final_obs"]):
+                    assert np.abs(info["final_obs"][i]).max() <= 10
+            returns = returns * 0.9 + info["raw_reward"]
+            reference_returns.append(returns.copy())
+            np.testing.assert_allclose(
+                reward, np.clip(info["raw_reward"] / np.sqrt(ret_var + 1e-8), -10, 10),
+                rtol=1e-5)
+            returns[term | trunc] = 0.0
+        norm.end_rollout()
+        # The statistics after a rollout: ppo2's running update over every observation and
+        # return seen so far (RunningMeanStd over all of them at once).
+        ref = RunningMeanStd(shape=(3,))
+        ref.update(np.concatenate(raw_obs).astype(np.float64))
+        np.testing.assert_allclose(norm.obs_rms.mean, ref.mean, rtol=1e-9)
+        np.testing.assert_allclose(norm.obs_rms.var, ref.var, rtol=1e-9)
+        ret = RunningMeanStd(shape=())
+        ret.update(np.concatenate(reference_returns))
+        assert float(norm.return_rms.var) == pytest.approx(float(ret.var), rel=1e-9)
+    norm.close()
+
+
+def test_a_resumed_normalised_run_is_the_uninterrupted_run(tmp_path: Path) -> None:
+    cfg = pendulum_cfg(4)
+    whole: list[dict[str, Any]] = []
+    trainer = Trainer(cfg)
+    create_run_dir(tmp_path / "whole", cfg)
+    train(trainer, tmp_path / "whole", whole)
+    trainer.close()
+
+    parts: list[dict[str, Any]] = []
+    first = Trainer(cfg)
+    create_run_dir(tmp_path / "parts", cfg)
+    train(first, tmp_path / "parts", parts, max_iterations=2)
+    first.close()
+    state = load_checkpoint(tmp_path / "parts" / "checkpoints" / "latest.pt")
+    saved = state["normalization"]
+    assert saved["obs_rms"]["count"] > 128 and saved["return_rms"]["count"] > 128
+    resumed = Trainer(config_mod.from_dict(state["config"]))
+    resumed.load_state_dict(state)
+    train(resumed, tmp_path / "parts", parts, resume_step=resumed.global_step)
+    resumed.close()
+    assert len(whole) == len(parts) == 4
+    for i, (a, b) in enumerate(zip(whole, parts, strict=True)):
+        same = [x == y or (x != x and y != y) for x, y in zip(a.values(), b.values(),
+                                                             strict=True)]
+        assert all(same), f"iteration {i + 1} differs"
+
+
+def test_eval_uses_the_training_run_s_statistics(tmp_path: Path) -> None:
+    cfg = pendulum_cfg(1)
+    trainer = Trainer(cfg)
+    create_run_dir(tmp_path / "run", cfg)
+    train(trainer, tmp_path / "run")
+    trainer.close()
+    final = tmp_path / "run" / "checkpoints" / "final.pt"
+    from pome_cli.learning import evaluate
+
+    seen: list[RolloutNormalization] = []
+    real = evaluate._normalized
+
+    def spy(*args: Any) -> Any:
+        out = real(*args)
+        seen.append(out)
+        return out
+
+    evaluate._normalized = spy  # type: ignore[assignment]
+    try:
+        result = evaluate.evaluate_checkpoint(final, episodes=1, deterministic=True)
+    finally:
+        evaluate._normalized = real  # type: ignore[assignment]
+    assert len(result.scores) == 1 and len(seen) == 1 and seen[0].frozen
+    state = load_checkpoint(final)
+    np.testing.assert_array_equal(seen[0].obs_rms.mean,
+                                  state["normalization"]["obs_rms"]["mean"].numpy())
+    # A checkpoint without its statistics is refused in one line.
+    del state["normalization"]
+    stripped = tmp_path / "stripped.pt"
+    save_checkpoint(stripped, state)
+    code, _, err = pome_in_process("eval", str(stripped))
+    assert code == 2 and "holds no normalisation statistics" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+# --------------------------------------------------------------------- bad input
+class _BoxEnv(gym.Env):
+    def __init__(self, obs_space: gym.spaces.Space, action_space: gym.spaces.Space) -> None:
+        self.observation_space, self.action_space = obs_space, action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> Any:
+        return self.observation_space.sample(), {}
+
+    def step(self, action: Any) -> Any:
+        return self.observation_space.sample(), 0.0, False, False, {}
+
+
+BAD = {
+    "PomeTest/MatrixAction-v0": (gym.spaces.Box(-1, 1, (3,)), gym.spaces.Box(-1, 1, (2, 2)),
+                                 "1-d Box actions only"),
+    "PomeTest/UnboundedAction-v0": (gym.spaces.Box(-1, 1, (3,)),
+                                    gym.spaces.Box(-np.inf, np.inf, (2,)), "bounded Box"),
+    "PomeTest/ImageBoxAction-v0": (gym.spaces.Box(0, 255, (3, 16, 16), np.uint8),
+                                   gym.spaces.Box(-1, 1, (2,)), "1-d Box observations only"),
+    "PomeTest/MultiDiscreteAction-v0": (gym.spaces.Box(-1, 1, (3,)),
+                                        gym.spaces.MultiDiscrete([2, 3]),
+                                        "supports Discrete and 1-d Box action spaces"),
+}
+for _id, (_obs, _act, _) in BAD.items():
+    if _id not in gym.registry:
+        gym.register(_id, entry_point=lambda obs=_obs, act=_act: _BoxEnv(obs, act))
+
+
+@pytest.mark.parametrize("env_id", sorted(BAD))
+def test_action_spaces_the_learner_cannot_drive_are_one_line(env_id: str,
+                                                                 tmp_path: Path) -> None:
+    code, _, err = pome_in_process("run", "--preset", "mujoco-ppo", "--env", env_id,
+                                   "--run-dir", str(tmp_path / "run"))
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and BAD[env_id][2] in lines[0] and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_mujoco_env_without_the_extra_names_it(monkeypatch: pytest.MonkeyPatch,
+                                                 tmp_path: Path) -> None:
+    def missing(*args: Any, **kwargs: Any) -> Any:
+        raise gym.error.DependencyNotInstalled('MuJoCo is not installed, run `pip install '
+                                               '"gymnasium[mujoco]"`')
+
+    monkeypatch.setattr(gym, "make_vec", missing)
+    code, _, err = pome_in_process("run", "--preset", "mujoco-ppo", "--env", "Hopper-v4",
+                                   "--run-dir", str(tmp_path / "run"))
+    assert code == 2
+    assert err.strip().splitlines() == [
+        'error: Hopper-v4 needs MuJoCo: pip install -e ".[mujoco]" (in the pome checkout), '
+        "which installs Gymnasium's MuJoCo envs and the simulator"]
+    assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------------- MuJoCo smoke
+def test_a_short_mujoco_run_trains_and_evaluates(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    run_dir = tmp_path / "hopper"
+    code, _, err = pome_in_process(
+        "run", "--preset", "mujoco-pome", "--env", "Hopper-v4", "--total-timesteps", "512",
+        "--run-dir", str(run_dir), "ppo.num_steps=256", "ppo.num_minibatches=4",
+        "ppo.update_epochs=2", "pome.model_epochs=2", "pome.model_minibatches=4")
+    assert code == 0, err
+    metrics = (run_dir / "metrics.csv").read_text().splitlines()
+    assert len(metrics) == 3
+    code, _out, err = pome_in_process("eval", str(run_dir / "checkpoints" / "final.pt"),
+                                     "--episodes", "1", "--deterministic")
+    assert code == 0, err
+    assert "game 1/1" in err
