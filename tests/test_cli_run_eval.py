@@ -205,7 +205,6 @@ def test_cartpole_eval_deterministic_json(pome, cartpole_run: Path, tmp_path: Pa
 def test_deterministic_eval_plays_the_greedy_policy(
     cartpole_run: Path, monkeypatch: pytest.MonkeyPatch
 ):
-    from pome_cli.learning import evaluate
     from pome_cli.learning.evaluate import evaluate_checkpoint
 
     final = cartpole_run / "checkpoints" / "final.pt"
