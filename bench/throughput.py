@@ -60,7 +60,8 @@ def _cuda_peak_mb() -> float | None:
 
 
 def worker_train(preset: str, env: str, iterations: int, warmup: int, device: str,
-                 overrides: list[str], roofline: bool = False) -> dict[str, Any]:
+                 overrides: list[str], roofline: bool = False,
+                 peak_size: int = 2048) -> dict[str, Any]:
     """Trains ``warmup + iterations`` iterations of a preset; times the last ``iterations``.
 
     ``roofline``: afterwards, count each phase's multiply-adds on the last rollout and time
@@ -112,7 +113,7 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
 
         runners = kernel_roofline.phase_runners(trainer, last["rollout"], last["update"])
         seconds = {name: phases[timer] for name, timer in kernel_roofline.TIMER_OF_PHASE.items()}
-        out["roofline"] = kernel_roofline.roofline(runners, seconds)
+        out["roofline"] = kernel_roofline.roofline(runners, seconds, peak_size=peak_size)
     trainer.close()
     return out
 
@@ -260,7 +261,9 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
             else:
                 payload = {"preset": name, "env": env, "iterations": iterations,
                            "warmup": warmup, "device": args.device, "overrides": overrides,
-                           "roofline": args.roofline and rep == 0}
+                           "roofline": args.roofline and rep == 0,
+                           # A 2048³ bf16 product takes minutes without native bf16.
+                           "peak_size": 256 if args.smoke else 2048}
                 res = run_worker("train", payload, args.timeout)
             results[name].append(res)
             shown = f"{res['sps']:,.0f} SPS" if "sps" in res else res
@@ -362,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         p = json.loads(args.payload)
         if args.worker == "train":
             out = worker_train(p["preset"], p["env"], p["iterations"], p["warmup"],
-                               p["device"], p["overrides"], p.get("roofline", False))
+                               p["device"], p["overrides"], p.get("roofline", False),
+                               p.get("peak_size", 2048))
         elif args.worker == "raw_env":
             out = worker_raw_env(p["preset"], p["env"], p["steps"], p["overrides"])
         else:
