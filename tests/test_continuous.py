@@ -243,3 +243,40 @@ def test_a_short_mujoco_run_trains_and_evaluates(tmp_path: Path) -> None:
                                      "--episodes", "1", "--deterministic")
     assert code == 0, err
     assert "game 1/1" in err
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", "HalfCheetah-v4"])
+def test_a_mujoco_env_state_round_trips_bit_for_bit(env_id: str) -> None:
+    """The physics state (mj_getState's integration state: the solver's warm start included)
+    and the wrappers' counters come back exactly: the same actions give the same frames,
+    episode ends included."""
+    pytest.importorskip("mujoco")
+    import io
+
+    from pome_cli.envs import env_state
+    from pome_cli.envs.factory import make_envs
+    from pome_cli.runs.config import EnvConfig
+
+    envs, _ = make_envs(EnvConfig(id=env_id, num_envs=2))
+    obs, _ = envs.reset(seed=3)
+    actions = np.random.default_rng(0).uniform(
+        -1, 1, size=(160, 2, *envs.single_action_space.shape)).astype(np.float32)
+    for t in range(60):
+        obs, *_ = envs.step(actions[t])
+    saved = env_state.capture(envs, obs)
+    assert saved is not None
+    buffer = io.BytesIO()
+    torch.save(saved, buffer)  # through a checkpoint: tensors and plain data only
+    buffer.seek(0)
+    saved = torch.load(buffer, weights_only=True)
+    after = [envs.step(actions[t]) for t in range(60, 160)]
+    other, _ = make_envs(EnvConfig(id=env_id, num_envs=2))
+    other.reset(seed=99)
+    np.testing.assert_array_equal(env_state.restore(other, saved), obs)
+    again = [other.step(actions[t]) for t in range(60, 160)]
+    for (o1, r1, d1, t1, _), (o2, r2, d2, t2, _) in zip(after, again, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(r1, r2)
+        assert (d1 == d2).all() and (t1 == t2).all()
+    envs.close()
+    other.close()

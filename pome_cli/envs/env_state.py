@@ -4,8 +4,10 @@
 vectorization_mode="sync")`` under :class:`~pome_cli.envs.env_wrappers.EpisodeStatistics`)
 whose every sub-env holds only plain data: numbers, strings, numpy arrays, and its
 ``np_random`` generator. That covers Gymnasium's classic-control envs (CartPole, Acrobot,
-MountainCar, Pendulum, ...) and its toy-text ones. :func:`restore` writes it back into envs
-built from the same config.
+MountainCar, Pendulum, ...) and its toy-text ones, and its MuJoCo envs (HalfCheetah, Hopper,
+Walker2d, ...), whose physics state is read with ``mujoco.mj_getState`` (the
+``mjSTATE_INTEGRATION`` state: everything the next step depends on, solver warm start
+included). :func:`restore` writes it back into envs built from the same config.
 
 It returns ``None`` (the envs restart on resume) for envs that cannot give their state as
 plain data: ale-py's ``AtariVectorEnv`` (the emulators live in C++ threads, with no per-env
@@ -34,8 +36,11 @@ ENV_STATE_FORMAT = "pome-env-state-1"
 _HARMLESS = (gym.spaces.Space, EnvSpec, np.random.Generator)
 """Attribute types that are no state of the game (or, the generator, saved on its own)."""
 
-_SKIPPED = {"env", "_np_random"}
-"""The link to the wrapped env, and the generator (its bit-generator state is saved)."""
+_SKIPPED = {"env", "_np_random", "model", "mujoco_renderer"}
+"""The link to the wrapped env, the generator (its bit-generator state is saved), and a
+MuJoCo env's model and renderer (no state: the physics state is in its ``data``)."""
+
+_MUJOCO_STATE = "__mujoco_state__"
 
 
 class _NotPlain(Exception):
@@ -78,10 +83,29 @@ def _layer_state(layer: Any) -> dict[str, Any]:
     for name, value in vars(layer).items():
         if name in _SKIPPED or isinstance(value, _HARMLESS):
             continue
+        if type(value).__name__ == "MjData" and hasattr(layer, "model"):
+            state[name] = {_MUJOCO_STATE: torch.from_numpy(_mujoco_state(layer.model, value))}
+            continue
         if callable(value) and not isinstance(value, np.ndarray):
             raise _NotPlain
         state[name] = _to_plain(value)
     return state
+
+
+def _mujoco_state(model: Any, data: Any) -> np.ndarray:
+    import mujoco
+
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(model, spec), dtype=np.float64)
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
+def _set_mujoco_state(model: Any, data: Any, state: np.ndarray) -> None:
+    import mujoco
+
+    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+    mujoco.mj_forward(model, data)  # the quantities derived from it (positions of bodies ...)
 
 
 def _layers(env: gym.Env) -> list[Any]:
@@ -143,7 +167,11 @@ def restore(envs: Any, state: dict[str, Any]) -> np.ndarray:
             raise ValueError("the saved env state is of other env wrappers")
         for layer, attributes in zip(layers, saved["layers"], strict=True):
             for name, value in attributes.items():
-                setattr(layer, name, _from_plain(value))
+                if isinstance(value, dict) and _MUJOCO_STATE in value:
+                    _set_mujoco_state(layer.model, getattr(layer, name),
+                                      value[_MUJOCO_STATE].numpy())
+                else:
+                    setattr(layer, name, _from_plain(value))
         layers[-1].np_random.bit_generator.state = _from_plain(saved["np_random"])
     stats._counter.returns[:] = _from_plain(state["episode_returns"])
     stats._counter.lengths[:] = _from_plain(state["episode_lengths"])
