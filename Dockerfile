@@ -11,7 +11,13 @@ ARG TORCH=cpu
 
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PYTHONUNBUFFERED=1
+    PYTHONUNBUFFERED=1 \
+    MUJOCO_GL=egl
+
+# EGL for MuJoCo's off-screen rendering (`pome eval --video` on a MuJoCo env).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1 \
+    && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/pome
 RUN pip install --index-url "https://download.pytorch.org/whl/${TORCH}" torch
@@ -20,7 +26,7 @@ COPY pyproject.toml README.md ./
 COPY wrappers ./wrappers
 COPY pome_cli ./pome_cli
 COPY presets ./presets
-RUN pip install ".[minatar]"
+RUN pip install ".[minatar,mujoco]"
 
 WORKDIR /work
 ENTRYPOINT ["pome"]

@@ -239,10 +239,32 @@ def test_a_short_mujoco_run_trains_and_evaluates(tmp_path: Path) -> None:
     assert code == 0, err
     metrics = (run_dir / "metrics.csv").read_text().splitlines()
     assert len(metrics) == 3
-    code, _out, err = pome_in_process("eval", str(run_dir / "checkpoints" / "final.pt"),
-                                     "--episodes", "1", "--deterministic")
+    code, out, err = pome_in_process("eval", str(run_dir / "checkpoints" / "final.pt"),
+                                     "--episodes", "1", "--deterministic", "--video",
+                                     str(tmp_path / "hopper.mp4"))
     assert code == 0, err
-    assert "game 1/1" in err
+    assert "game 1/1" in err and "video:" in out
+    assert (tmp_path / "hopper.mp4").stat().st_size > 1000  # EGL, off screen
+
+
+def test_a_video_without_its_gl_library_is_one_line(pome: Any, tmp_path: Path) -> None:
+    """MUJOCO_GL names a backend whose library this machine lacks: one line, exit 2."""
+    pytest.importorskip("mujoco")
+    import ctypes.util
+
+    if ctypes.util.find_library("OSMesa"):
+        pytest.skip("OSMesa is installed here")
+    run_dir = tmp_path / "run"
+    proc = pome("run", "--preset", "mujoco-ppo", "--env", "Hopper-v4", "--total-timesteps",
+                "64", "--run-dir", str(run_dir), "ppo.num_steps=64", "ppo.num_minibatches=1",
+                "ppo.update_epochs=1")
+    assert proc.returncode == 0, proc.stderr
+    proc = pome("eval", str(run_dir / "checkpoints" / "final.pt"), "--episodes", "1",
+                "--video", str(tmp_path / "v.mp4"), env={"MUJOCO_GL": "osmesa"})
+    assert proc.returncode == 2
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "MUJOCO_GL=egl" in errors[0]
+    assert "Traceback" not in proc.stderr and not (tmp_path / "v.mp4").exists()
 
 
 @pytest.mark.parametrize("env_id", ["Hopper-v4", "HalfCheetah-v4"])

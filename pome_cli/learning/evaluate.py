@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -110,7 +111,14 @@ def _check_renders(envs: Any, env: str) -> None:
         frames = envs.render()
     except Exception as exc:  # e.g. DependencyNotInstalled: pygame for classic control
         first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-        raise UserError(f"--video: {env} cannot render its frames: {first}") from None
+        # A renderer that failed half-built (MuJoCo without its GL library) raises again in
+        # its __del__; the process is ending with the line below, so keep that one alone.
+        sys.unraisablehook = lambda unraisable: None
+        hint = ""
+        if "gl" in first.lower() or "mesa" in first.lower():
+            hint = ("; MuJoCo renders off screen with MUJOCO_GL=egl (libegl1) or "
+                    "MUJOCO_GL=osmesa (libosmesa6)")
+        raise UserError(f"--video: {env} cannot render its frames: {first}{hint}") from None
     if frames is None:
         raise UserError(f"--video: {env} does not render frames (no rgb_array render mode)")
 
@@ -140,6 +148,8 @@ def evaluate_checkpoint(
     num_envs = min(episodes, cfg.env.num_envs)
     env_cfg = dataclasses.replace(cfg.env, num_envs=num_envs)
     render = "rgb_array" if video_frames is not None else None
+    if render is not None:
+        _headless_mujoco_gl(cfg.env.id)
     envs, spec = make_envs(env_cfg, render_mode=render if _needs_render(cfg.env.id) else None)
     # Atari video: the emulator's RGB screen of the game env 0 plays, from a one-env copy
     # that gets env 0's seed and actions (ALE is deterministic without sticky actions).
@@ -249,6 +259,15 @@ def _normalized(envs: Any, cfg: Any, state: dict[str, Any], checkpoint: Path) ->
                                       frozen=True)
     normalized.load_state_dict(saved)
     return normalized
+
+
+def _headless_mujoco_gl(env_id: str) -> None:
+    """MuJoCo renders off screen through EGL unless ``MUJOCO_GL`` says otherwise (its default,
+    GLFW, needs a display). Set before the env, and so MuJoCo's renderer, is built."""
+    import gymnasium as gym
+
+    if env_id in gym.registry and "mujoco" in str(gym.spec(env_id).entry_point):
+        os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _needs_render(env_id: str) -> bool:
