@@ -162,6 +162,11 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
     run.episode_steps, run.scores = read_episodes(layout.episodes)
     if layout.is_finished():
         run.status = "finished"
+    elif (not layout.checkpoints.exists() and state is None and run.total_steps
+          and run.steps >= run.total_steps):
+        # A committed result folder (config.yaml and the CSVs, never checkpoints) whose
+        # metrics reached the run's planned steps.
+        run.status = "finished"
     elif state == "running":
         run.status = "running"
     elif state == "failed":
