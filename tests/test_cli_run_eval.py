@@ -65,6 +65,12 @@ def test_atari_nondecay_run_then_eval(pome, tmp_path: Path):
     # L_T summed over the stack: a model that copies the frames is already this close, and
     # the old per-pixel mean (about 28,000 times smaller) could not reach the bound.
     assert 1e-3 < float(rows[0]["pome/model_loss"]) < 1e3
+    # The bonus's size: at most α times the TD error by the clip; ε's parts are logged too.
+    for row in rows:
+        assert 0 < float(row["pome/bonus_to_td_ratio"]) <= 0.1 + 1e-6
+        assert 0 <= float(row["pome/clip_share"]) <= 1
+        assert float(row["pome/reward_discrepancy"]) >= 0
+        assert float(row["pome/value_discrepancy"]) > 0
     episodes = read_csv(run_dir / "episodes.csv")
     assert len(episodes) >= 8  # every env finished at least one 100-step game
     for row in episodes:

@@ -24,6 +24,8 @@ PUBLISHED_COLUMNS = (
     "time/rollout_s", "time/env_s", "time/policy_s", "time/advantages_s",
     "time/model_train_s", "time/update_s",
     "charts/forced_share",
+    "pome/bonus_to_td_ratio", "pome/clip_share", "pome/reward_discrepancy",
+    "pome/value_discrepancy",
 )
 """The header of metrics.csv that users' plots read: the names and their order are fixed."""
 

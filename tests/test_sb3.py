@@ -44,6 +44,10 @@ POME_KEYS = (
     "pome/alpha",
     "pome/model_loss",
     "pome/reward_model_loss",
+    "pome/bonus_to_td_ratio",
+    "pome/clip_share",
+    "pome/reward_discrepancy",
+    "pome/value_discrepancy",
 )
 
 
@@ -260,6 +264,7 @@ def test_pome_on_cartpole_uses_the_model_before_training_it() -> None:
     logged = after.logged[0]
     assert set(POME_KEYS) <= set(logged)
     assert logged["pome/bonus_abs_mean"] == pytest.approx(float(first.bonuses.abs().mean()))
+    assert 0 < logged["pome/bonus_to_td_ratio"] <= first.alpha + 1e-6  # the clip bounds it by α
     assert np.isfinite(logged["pome/model_loss"]) and np.isfinite(logged["pome/model_train_loss"])
 
 

@@ -31,6 +31,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from tests.paper_reference import SCALAR_FIELDS, paper_quantities
 from tests.test_wrapper_reference import (
     ARRAY_FIELDS,
     SCHEDULES,
@@ -199,51 +200,10 @@ def run(
 def reference(rec: Record) -> dict[str, Any]:
     """The paper's quantities for one rollout, in float64, straight from the equations."""
     d = rec.arrays()
-    obs, actions, rewards = d["obs"], d["actions"].astype(np.float64), d["rewards"]
-    terminated, truncated, valid = d["terminated"], d["truncated"], d["valid"]
-    k, n = rewards.shape
-    not_terminal = 1.0 - terminated.astype(np.float64)
-
-    values = value_np(obs)
-    q_f = rewards + GAMMA * not_terminal * value_np(d["next_obs"])
-    pred_next, pred_reward = model_np(obs, actions)
-    q_b = pred_reward + GAMMA * not_terminal * value_np(pred_next)
-    delta = q_f - values
-    eps = np.abs(q_b - q_f)
-    median = float(np.median(eps[valid]))
-    bound = np.abs(delta)
-    bonus = ALPHA * np.clip(eps - median, -bound, bound)
-    delta_pome = delta + bonus
-
-    advantages = np.zeros((k, n))
-    for t in range(k):
-        for i in range(n):
-            if not valid[t, i]:
-                continue
-            total = 0.0
-            for j in range(k - t):
-                total += (GAMMA * GAE_LAMBDA) ** j * delta_pome[t + j, i]
-                if terminated[t + j, i] or truncated[t + j, i]:
-                    break
-            advantages[t, i] = total
-
-    transition_err = ((pred_next - d["next_obs"]) ** 2).sum(axis=-1)
-    reward_err = (pred_reward - rewards) ** 2
-    return {
-        "advantages": advantages,
-        "returns": advantages + values,
-        "values": values,
-        "td_errors": delta,
-        "pome_td_errors": delta_pome,
-        "model_free_targets": q_f,
-        "model_based_targets": q_b,
-        "discrepancies": eps,
-        "bonuses": bonus,
-        "valid": valid,
-        "discrepancy_median": median,
-        "model_loss": float(transition_err[valid].mean()),
-        "reward_model_loss": float(reward_err[valid].mean()),
-    }
+    d["actions"] = d["actions"].astype(np.float64)
+    return paper_quantities(
+        d, value_np, model_np, gamma=GAMMA, gae_lambda=GAE_LAMBDA, alpha=ALPHA
+    )
 
 
 def assert_matches_reference(result: dict[str, Any], ref: dict[str, Any]) -> None:
@@ -259,7 +219,7 @@ def assert_matches_reference(result: dict[str, Any], ref: dict[str, Any]) -> Non
         np.testing.assert_array_equal(result[name][invalid], 0.0, err_msg=name)
     np.testing.assert_allclose(result["values"], ref["values"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(result["returns"][invalid], ref["values"][invalid], atol=1e-5)
-    for name in ("discrepancy_median", "model_loss", "reward_model_loss"):
+    for name in SCALAR_FIELDS:
         assert isinstance(result[name], float), name
         np.testing.assert_allclose(result[name], ref[name], rtol=1e-5, atol=1e-5, err_msg=name)
     assert result["alpha"] == ALPHA

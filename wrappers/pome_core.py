@@ -200,6 +200,10 @@ class PomeResult:
         model_free_targets: ``Q_f``.
         model_based_targets: ``Q_b`` (NaN without a model).
         discrepancies: ``ε_t = |Q_b − Q_f|`` (NaN without a model).
+        reward_discrepancies: ``|r̂(s_t,a_t) − r_t|``, the reward part of ``ε_t`` (NaN
+            without a model).
+        value_discrepancies: ``γ|V(T̂(s_t,a_t)) − V(s_{t+1})|``, its value part (0 at a
+            terminal step; NaN without a model); ``ε_t`` is at most the sum of the two.
         bonuses: ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (zero unless the target is ``"pome"``).
         valid: bool, the agent's decisions (``Rollout.decisions``): the samples of the PPO
             loss; every quantity above is zero (or NaN) where it is ``False``.
@@ -208,6 +212,12 @@ class PomeResult:
         alpha: ``α``.
         model_loss: ``L_T`` of the model on this rollout's valid transitions (NaN: no model).
         reward_model_loss: ``L_r`` likewise.
+        bonus_to_td_ratio: the bonus's size, ``mean|bonus_t| / mean|δ_t|`` over the valid
+            samples; at most ``α`` by the clip (NaN unless the target is ``"pome"``).
+        clip_share: the share of valid samples where the clip binds, ``|ε_t − ε̄| > |δ_t|``
+            (NaN unless the target is ``"pome"``).
+        reward_discrepancy_mean: ``mean |r̂ − r|`` over the valid samples (NaN: no model).
+        value_discrepancy_mean: ``mean γ|V(T̂) − V(s')|`` likewise.
         model_train_loss: the mean loss of the model's update on this rollout (NaN: none).
         model_train_time_s: seconds spent training the model on this rollout.
         advantage_time_s: seconds spent on value passes, model predictions and the math.
@@ -222,6 +232,8 @@ class PomeResult:
     model_free_targets: torch.Tensor
     model_based_targets: torch.Tensor
     discrepancies: torch.Tensor
+    reward_discrepancies: torch.Tensor
+    value_discrepancies: torch.Tensor
     bonuses: torch.Tensor
     valid: torch.Tensor
     forced: torch.Tensor
@@ -229,6 +241,10 @@ class PomeResult:
     alpha: float
     model_loss: float
     reward_model_loss: float
+    bonus_to_td_ratio: float
+    clip_share: float
+    reward_discrepancy_mean: float
+    value_discrepancy_mean: float
     model_train_loss: float = float("nan")
     model_train_time_s: float = 0.0
     advantage_time_s: float = 0.0
@@ -508,10 +524,11 @@ def _compute(
     )
     td_errors = pome_math.td_error(q_f, values) * validf
     nan = torch.full_like(values, float("nan"))
-    q_b, discrepancies = nan, nan
+    q_b, discrepancies, reward_part, value_part = nan, nan, nan, nan
     median = torch.tensor(float("nan"), device=dev)
     bonuses = torch.zeros_like(values)
     model_loss = reward_model_loss = float("nan")
+    reward_part_mean = value_part_mean = bonus_to_td = clip_share = float("nan")
 
     if dynamics_model is not None:
         flat_valid = valid.reshape(-1)
@@ -533,15 +550,27 @@ def _compute(
             forced_continuation,
         )
         discrepancies = pome_math.discrepancy(q_b, q_f) * validf
+        reward_part = pome_math.reward_discrepancy(pred_rewards.reshape(k, n), rewards) * validf
+        value_part = pome_math.value_discrepancy(
+            pred_values.reshape(k, n), next_values, terminated, gamma
+        ) * validf
         if bool(flat_valid.any()):
             model_loss = float(transition_err[flat_valid].mean())
             reward_err = (pred_rewards - rewards.reshape(-1)) ** 2
             reward_model_loss = float(reward_err[flat_valid].mean())
+            reward_part_mean = float(reward_part[valid].mean())
+            value_part_mean = float(value_part[valid].mean())
 
     if target == "pome":
         median = pome_math.discrepancy_median(discrepancies, valid)
         bonuses = pome_math.exploration_bonus(discrepancies, median, td_errors, alpha)
         deltas = pome_math.pome_td_error(td_errors, bonuses)
+        if bool(valid.any()):
+            td_size = float(td_errors[valid].abs().mean())
+            bonus_size = float(bonuses[valid].abs().mean())
+            bonus_to_td = bonus_size / td_size if td_size > 0 else float("nan")
+            binds = pome_math.clip_binds(discrepancies, median, td_errors)
+            clip_share = float(binds[valid].float().mean())
     elif target == "model_based":
         deltas = pome_math.td_error(q_b, values) * validf
     else:
@@ -562,6 +591,8 @@ def _compute(
         model_free_targets=q_f * validf,
         model_based_targets=q_b * validf,
         discrepancies=discrepancies,
+        reward_discrepancies=reward_part,
+        value_discrepancies=value_part,
         bonuses=bonuses,
         valid=valid,
         forced=forced,
@@ -569,4 +600,8 @@ def _compute(
         alpha=alpha,
         model_loss=model_loss,
         reward_model_loss=reward_model_loss,
+        bonus_to_td_ratio=bonus_to_td,
+        clip_share=clip_share,
+        reward_discrepancy_mean=reward_part_mean,
+        value_discrepancy_mean=value_part_mean,
     )

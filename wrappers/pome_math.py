@@ -15,8 +15,11 @@ function                                paper
                                         ``δ̃_t = Q*_b,t − V(s_t)`` (eq. td-err-phi-mb)
 :func:`discrepancy`                     ``ε_t = |Q*_b,t − Q*_f,t|`` (discrepancy of targets)
 :func:`discrepancy_median`              ``ε̄ = Median(ε_1, …, ε_m)`` (Algorithm 1, line 11)
+:func:`reward_discrepancy`              ``|r̂(s_t,a_t) − r_t|``, the reward part of ``ε_t``
+:func:`value_discrepancy`               ``γ |V(T̂(s_t,a_t)) − V(s_{t+1})|``, its value part
 :func:`exploration_bonus`               ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (eq. deltapome-clip)
 :func:`pome_td_error`                   ``δ^POME_t = δ_t + bonus_t`` (eq. deltapome-clip)
+:func:`clip_binds`                      ``|ε_t − ε̄| > |δ_t|``: where the clip sets the bonus
 :func:`generalized_advantages`          ``Â_t = Σ_j (γλ)^j δ_{t+j}`` within an episode
                                         (eq. td-err-k and eq. adv-pome)
 :func:`value_targets`                   ``Â^POME_t + V_t``, the regression target of
@@ -61,6 +64,7 @@ from __future__ import annotations
 import torch
 
 __all__ = [
+    "clip_binds",
     "discrepancy",
     "discrepancy_median",
     "exploration_bonus",
@@ -69,8 +73,10 @@ __all__ = [
     "model_based_target",
     "model_free_target",
     "pome_td_error",
+    "reward_discrepancy",
     "td_error",
     "through_forced_steps",
+    "value_discrepancy",
     "value_loss",
     "value_targets",
 ]
@@ -152,6 +158,27 @@ def discrepancy(model_based: torch.Tensor, model_free: torch.Tensor) -> torch.Te
     return (model_based - model_free).abs()
 
 
+def reward_discrepancy(predicted_rewards: torch.Tensor, rewards: torch.Tensor) -> torch.Tensor:
+    """The reward part of ``ε_t``: ``|r̂(s_t,a_t) − r_t|``."""
+    return (predicted_rewards - rewards).abs()
+
+
+def value_discrepancy(
+    predicted_next_values: torch.Tensor,
+    next_values: torch.Tensor,
+    terminated: torch.Tensor,
+    gamma: float,
+) -> torch.Tensor:
+    """The value part of ``ε_t``: ``γ (1 − terminated_t) |V(T̂(s_t,a_t)) − V(s_{t+1})|``.
+
+    ``Q*_b,t − Q*_f,t = (r̂ − r) + γ (1 − terminated_t) (V(T̂) − V(s_{t+1}))`` (a forced
+    continuation is in both targets and cancels), so ``ε_t`` is at most the sum of this and
+    :func:`reward_discrepancy`, and equals it when the two errors have one sign.
+    """
+    not_terminal = 1.0 - terminated.to(predicted_next_values.dtype)
+    return gamma * not_terminal * (predicted_next_values - next_values).abs()
+
+
 def discrepancy_median(discrepancies: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """``ε̄``: the median of ``ε_t`` over the valid samples of the rollout, all envs pooled.
 
@@ -174,6 +201,16 @@ def exploration_bonus(
     bound = td_errors.abs()
     centred = discrepancies - median
     return alpha * torch.maximum(torch.minimum(centred, bound), -bound)
+
+
+def clip_binds(
+    discrepancies: torch.Tensor, median: torch.Tensor | float, td_errors: torch.Tensor
+) -> torch.Tensor:
+    """Where the clip of :func:`exploration_bonus` binds: ``|ε_t − ε̄| > |δ_t|`` (bool).
+
+    There the bonus is ``±α|δ_t|``, the most the clip allows, whatever ε's size.
+    """
+    return (discrepancies - median).abs() > td_errors.abs()
 
 
 def pome_td_error(td_errors: torch.Tensor, bonuses: torch.Tensor) -> torch.Tensor:

@@ -92,11 +92,15 @@ class PomeVectorWrapper(VectorWrapper):
     (:meth:`~wrappers.pome_core.PomeResult.as_info`): a dict
     of ``(num_steps, num_envs)`` float32 arrays ``advantages``, ``returns``, ``values``,
     ``td_errors`` (δ), ``pome_td_errors`` (δ^POME), ``model_free_targets`` (Q_f),
-    ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``bonuses``, ``valid`` (bool: the
-    agent's decisions, the samples of the PPO loss), ``forced`` (bool), and
+    ``model_based_targets`` (Q_b), ``discrepancies`` (ε), ``reward_discrepancies``
+    (|r̂ − r|) and ``value_discrepancies`` (γ|V(T̂) − V(s')|), ε's two parts, ``bonuses``,
+    ``valid`` (bool: the agent's decisions, the samples of the PPO loss), ``forced`` (bool), and
     the scalars ``discrepancy_median`` (ε̄), ``alpha``, ``model_loss`` (L_T of the model that
     made the bonuses, on this rollout, before training on it), ``reward_model_loss`` (L_r,
-    likewise), ``model_train_loss`` (the mean training loss of this rollout's update), and
+    likewise), the bonus's size ``bonus_to_td_ratio`` (mean|bonus| / mean|δ|) and
+    ``clip_share`` (where ``|ε − ε̄| > |δ|``), ``reward_discrepancy_mean`` and
+    ``value_discrepancy_mean``, ``model_train_loss`` (the mean training loss of this rollout's
+    update), and
     the wall times ``advantage_time_s`` (value passes, model predictions and the math),
     ``model_train_time_s`` and ``wrapper_time_s`` (all the wrapper's own work in the step that
     ended the rollout: recording, both of the others, and the conversions; the same number as

@@ -146,7 +146,10 @@ class PomeCallback(BaseCallback):
     Logged to SB3's logger each rollout: ``pome/bonus_mean``, ``pome/bonus_abs_mean``,
     ``pome/discrepancy_median``, ``pome/alpha``, ``pome/model_loss`` (``L_T`` of the model
     that made the bonuses, on this rollout), ``pome/reward_model_loss`` (``L_r``, likewise),
-    and ``pome/model_train_loss`` (the mean loss of this rollout's model update). Quantities
+    ``pome/model_train_loss`` (the mean loss of this rollout's model update), the bonus's size
+    ``pome/bonus_to_td_ratio`` (``mean|bonus| / mean|δ|``) and ``pome/clip_share`` (where
+    ``|ε − ε̄| > |δ|``), and ε's parts ``pome/reward_discrepancy`` (``mean|r̂ − r|``) and
+    ``pome/value_discrepancy`` (``mean γ|V(T̂) − V(s')|``). Quantities
     a target does not define are NaN. Under ``VecNormalize(norm_obs=True)`` also the drift of
     its observation statistics over the rollout, ``μ, σ²`` at its start against its end, in
     units of the starting ``σ = sqrt(σ² + ε)``: ``pome/obs_norm_mean_shift``
@@ -586,6 +589,10 @@ class PomeCallback(BaseCallback):
         record("pome/model_loss", float(result.model_loss))
         record("pome/reward_model_loss", float(result.reward_model_loss))
         record("pome/model_train_loss", float(result.model_train_loss))
+        record("pome/bonus_to_td_ratio", float(result.bonus_to_td_ratio))
+        record("pome/clip_share", float(result.clip_share))
+        record("pome/reward_discrepancy", float(result.reward_discrepancy_mean))
+        record("pome/value_discrepancy", float(result.value_discrepancy_mean))
         drift = self.last_obs_norm_drift or {}
         record("pome/obs_norm_mean_shift", drift.get("mean_shift", float("nan")))
         record("pome/obs_norm_std_change", drift.get("std_change", float("nan")))

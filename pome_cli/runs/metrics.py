@@ -65,6 +65,14 @@ class IterationMetrics(Mapping[str, float]):
     forced_share: float = _metric("charts/forced_share")
     """Share of this rollout's slots whose action the env forced (``info["forced_action"]``:
     the relaunch after a lost life); they count in ``global_step`` but are no decisions."""
+    bonus_to_td_ratio: float = _metric("pome/bonus_to_td_ratio")
+    """The bonus's size: ``mean|bonus| / mean|δ|`` over the rollout; at most α by the clip."""
+    clip_share: float = _metric("pome/clip_share")
+    """Share of the rollout's decisions where the clip binds (``|ε − ε̄| > |δ|``)."""
+    reward_discrepancy: float = _metric("pome/reward_discrepancy")
+    """``mean |r̂ − r|``: the reward part of ε."""
+    value_discrepancy: float = _metric("pome/value_discrepancy")
+    """``mean γ|V(T̂) − V(s')|``: the value part of ε."""
     recent_score: float = _metric("recent_score", csv=False)
     """Mean raw score of the last 100 games (progress display, TensorBoard, W&B)."""
 
