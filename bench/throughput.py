@@ -6,12 +6,15 @@ alike. Reported: median agent steps per second (SPS) over the repeats, per-phase
 iteration, ratios, peak RSS (and CUDA max allocated on GPU), and the machine.
 
     python bench/throughput.py                        # Atari (Breakout), MinAtar, CartPole
+    python bench/throughput.py --suites mujoco --repeats 5 --iterations 3   # HalfCheetah-v4
     python bench/throughput.py --suites atari --env Pong --repeats 5 --iterations 8
     python bench/throughput.py --device cuda --json bench.json --markdown bench.md
     python bench/throughput.py --smoke                # seconds: checks the plumbing only
 
 SB3 runs only with the ``bench`` extra installed (``pip install -e ".[bench]"``); only its
-wall time is compared, with rl-zoo3's Atari settings on the same game and step count.
+wall time is compared: on Atari with rl-zoo3's Atari settings on the same game and step count,
+on MuJoCo with the ``mujoco-ppo`` settings (1 env × 2048 steps, 10 epochs × 32 minibatches,
+``MlpPolicy`` 64-64, ``VecNormalize`` of observations and rewards, the preset's torch threads).
 """
 
 from __future__ import annotations
@@ -42,8 +45,12 @@ SUITES = {
     "atari": ("atari-ppo", "atari-nondecay", "atari-model-based"),
     "minatar": ("minatar-ppo", "minatar-pome"),
     "cartpole": ("cartpole-ppo", "cartpole-pome"),
+    "mujoco": ("mujoco-ppo", "mujoco-pome"),
 }
-SUITE_ENVS = {"atari": "Breakout", "minatar": "MinAtar/Breakout-v1", "cartpole": "CartPole-v1"}
+SUITE_ENVS = {"atari": "Breakout", "minatar": "MinAtar/Breakout-v1", "cartpole": "CartPole-v1",
+              "mujoco": "HalfCheetah-v4"}
+SB3_SUITES = ("atari", "mujoco")
+"""The suites with an SB3 PPO peer."""
 
 
 # ----------------------------------------------------------------------------- workers
@@ -129,7 +136,12 @@ def worker_raw_env(preset: str, env: str, steps: int, overrides: list[str]) -> d
     envs, _ = make_envs(cfg.env)
     rng = np.random.default_rng(0)
     n = cfg.env.num_envs
-    actions = rng.integers(0, envs.single_action_space.n, size=(steps // n + 10, n))
+    space = envs.single_action_space
+    if hasattr(space, "n"):
+        actions = rng.integers(0, space.n, size=(steps // n + 10, n))
+    else:  # a Box: uniform within its bounds
+        actions = rng.uniform(space.low, space.high, size=(steps // n + 10, n, *space.shape))
+        actions = actions.astype(space.dtype)
     envs.reset(seed=0)
     for a in actions[:10]:
         envs.step(a)
@@ -189,6 +201,53 @@ def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str,
             "threads": __import__("torch").get_num_threads()}
 
 
+def worker_sb3_mujoco(env: str, iterations: int, warmup: int, device: str,
+                      threads: int, num_steps: int = 2048) -> dict[str, Any]:
+    """SB3 PPO with the ``mujoco-ppo`` settings; times ``iterations`` rollout+update.
+
+    ``num_steps`` below 2048 (the smoke test) keeps 32 minibatches but runs one epoch.
+    """
+    try:
+        import torch
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.callbacks import BaseCallback
+        from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.vec_env import VecNormalize
+    except ImportError as exc:
+        return {"skipped": f"stable-baselines3 not installed ({exc.name})"}
+
+    if threads > 0:  # what the preset's torch_threads does for ours
+        torch.set_num_threads(threads)
+    vec = VecNormalize(make_vec_env(env, n_envs=1, seed=0), norm_obs=True, norm_reward=True,
+                       clip_obs=10.0, clip_reward=10.0, gamma=0.99)
+
+    class Stamps(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.times: list[float] = []
+
+        def _on_rollout_start(self) -> None:
+            self.times.append(time.perf_counter())
+
+        def _on_step(self) -> bool:
+            return True
+
+    model = PPO("MlpPolicy", vec, n_steps=num_steps, batch_size=max(num_steps // 32, 2),
+                n_epochs=10 if num_steps == 2048 else 1,
+                learning_rate=lambda progress: progress * 3e-4, clip_range=0.2, ent_coef=0.0,
+                vf_coef=0.5, max_grad_norm=0.5, gamma=0.99, gae_lambda=0.95, device=device,
+                verbose=0, seed=0)
+    stamps = Stamps()
+    total = (warmup + iterations + 1) * num_steps
+    model.learn(total_timesteps=total, callback=stamps)
+    times = stamps.times[warmup:warmup + iterations + 1]
+    elapsed = times[-1] - times[0]
+    steps = (len(times) - 1) * num_steps
+    return {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
+            "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
+            "threads": torch.get_num_threads()}
+
+
 # ------------------------------------------------------------------------------ driver
 def run_worker(kind: str, payload: dict[str, Any], timeout: float) -> dict[str, Any]:
     """Runs one measurement in a fresh interpreter and returns its JSON result."""
@@ -233,6 +292,13 @@ def summarise(name: str, results: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _preset_threads(preset: str, env: str, overrides: list[str]) -> int:
+    """The preset's ``torch_threads`` (0: torch's default)."""
+    from pome_cli.runs import config as config_mod
+
+    return config_mod.resolve(preset, overrides, {"env.id": env}).torch_threads
+
+
 def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     presets = SUITES[suite]
     if args.presets:
@@ -246,7 +312,7 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
         overrides += ["ppo.num_steps=16", "env.num_envs=2", "ppo.num_minibatches=2"]
     iterations = 1 if args.smoke else args.iterations
     warmup = 1 if args.smoke else args.warmup
-    names = ["raw-env", *presets] + (["sb3-ppo"] if suite == "atari" and args.sb3 else [])
+    names = ["raw-env", *presets] + (["sb3-ppo"] if suite in SB3_SUITES and args.sb3 else [])
     results: dict[str, list[dict[str, Any]]] = {n: [] for n in names}
     for rep in range(args.repeats):
         for name in names:
@@ -257,7 +323,12 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
             elif name == "sb3-ppo":
                 payload = {"env": env, "iterations": iterations, "warmup": warmup,
                            "device": args.device}
-                res = run_worker("sb3", payload, args.timeout)
+                if suite == "mujoco":
+                    payload["threads"] = _preset_threads(presets[0], env, overrides)
+                    payload["num_steps"] = 64 if args.smoke else 2048
+                    res = run_worker("sb3_mujoco", payload, args.timeout)
+                else:
+                    res = run_worker("sb3", payload, args.timeout)
             else:
                 payload = {"preset": name, "env": env, "iterations": iterations,
                            "warmup": warmup, "device": args.device, "overrides": overrides,
@@ -336,7 +407,7 @@ def markdown(report: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suites", default="atari,minatar,cartpole",
-                        help="comma-separated: atari, minatar, cartpole")
+                        help="comma-separated: atari, minatar, cartpole, mujoco")
     parser.add_argument("--env", default=None, help="Atari game (default Breakout)")
     parser.add_argument("--minatar-env", default=None, help="MinAtar id")
     parser.add_argument("--repeats", type=int, default=3, help="A B C rounds")
@@ -369,6 +440,9 @@ def main(argv: list[str] | None = None) -> int:
                                p.get("peak_size", 2048))
         elif args.worker == "raw_env":
             out = worker_raw_env(p["preset"], p["env"], p["steps"], p["overrides"])
+        elif args.worker == "sb3_mujoco":
+            out = worker_sb3_mujoco(p["env"], p["iterations"], p["warmup"], p["device"],
+                                    p["threads"], p["num_steps"])
         else:
             out = worker_sb3(p["env"], p["iterations"], p["warmup"], p["device"])
         print(json.dumps(out))

@@ -6,6 +6,9 @@
 # with the update's epochs and minibatches (the paper's unified objective). A Gaussian policy
 # with a state-independent log-std, separate 64-64 tanh actor and critic networks.
 torch_threads: 1  # tiny networks run fastest on one thread
+# torch.compile where a C++ compiler is found (else eager): the 1-env loop is bound by
+# per-operator overhead, and inductor's fused kernels cut it (docs/results/throughput/mujoco.md).
+compile: auto
 env:
   id: HalfCheetah-v4
   num_envs: 1

@@ -91,3 +91,23 @@ def test_env_overlap_smoke():
     for loop in ("env only", "policy only", "sequential", "overlapped"):
         line = next((ln for ln in proc.stdout.splitlines() if ln.startswith(loop)), None)
         assert line is not None and "s per 16 agent steps" in line, proc.stdout
+
+
+def test_throughput_mujoco_smoke_with_the_sb3_peer(tmp_path: Path):
+    pytest.importorskip("mujoco")
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
+         "mujoco", "--no-roofline", "--json", str(out)],
+        capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    (suite,) = json.loads(out.read_text())["suites"]
+    assert suite["env"] == "HalfCheetah-v4"
+    assert set(suite["rows"]) == {"raw-env", "mujoco-ppo", "mujoco-pome", "sb3-ppo"}
+    for name, row in suite["rows"].items():
+        assert row["repeats"] == 1 and not row["errors"], (name, row["errors"])
+        assert row["sps_median"] > 0
+    assert suite["rows"]["mujoco-pome"]["phases"]["time/model_train_s"] > 0
+    assert set(suite["paired_ratios"]) == {"mujoco-pome/mujoco-ppo", "mujoco-ppo/raw-env",
+                                           "mujoco-ppo/sb3-ppo"}

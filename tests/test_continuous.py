@@ -25,8 +25,9 @@ from tests.test_resume_state import stable
 
 PENDULUM = ["env.id=Pendulum-v1", "env.max_episode_steps=50",
             "ppo.num_steps=32", "ppo.num_minibatches=4", "ppo.update_epochs=2",
-            "pome.model_epochs=2", "pome.model_minibatches=4"]
-"""The mujoco-pome protocol at toy scale on a classic-control Box env."""
+            "pome.model_epochs=2", "pome.model_minibatches=4", "compile=none"]
+"""The mujoco-pome protocol at toy scale on a classic-control Box env (eager: compiling
+would add seconds to each test; the MuJoCo smoke test below runs the preset's compile)."""
 
 
 def pendulum_cfg(iterations: int, num_envs: int = 2) -> config_mod.Config:
@@ -257,7 +258,7 @@ def test_a_video_without_its_gl_library_is_one_line(pome: Any, tmp_path: Path) -
     run_dir = tmp_path / "run"
     proc = pome("run", "--preset", "mujoco-ppo", "--env", "Hopper-v4", "--total-timesteps",
                 "64", "--run-dir", str(run_dir), "ppo.num_steps=64", "ppo.num_minibatches=1",
-                "ppo.update_epochs=1")
+                "ppo.update_epochs=1", "compile=none")
     assert proc.returncode == 0, proc.stderr
     proc = pome("eval", str(run_dir / "checkpoints" / "final.pt"), "--episodes", "1",
                 "--video", str(tmp_path / "v.mp4"), env={"MUJOCO_GL": "osmesa"})

@@ -383,3 +383,19 @@ def test_compile_reduce_overhead_trains_a_tiny_atari_iteration_cuda(tmp_path: Pa
         assert all(torch.isfinite(p).all() for p in trainer.agent.parameters())
     finally:
         trainer.close()
+
+
+def test_compile_auto_compiles_only_where_code_can_be_generated(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from pome_cli.runs import runtime
+
+    cpu = torch.device("cpu")
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr(runtime.shutil, "which", lambda name: None)
+    assert not runtime.can_compile(cpu)
+    assert resolve_compile("auto", cpu) == "none"
+    monkeypatch.setattr(runtime.shutil, "which", lambda name: f"/usr/bin/{name}")
+    headers = Path(runtime.sysconfig.get_paths()["include"]) / "Python.h"
+    assert resolve_compile("auto", cpu) == ("default" if headers.is_file() else "none")
+    assert resolve_compile("none", cpu) == "none"  # only auto looks

@@ -60,6 +60,10 @@ class DynamicsModelTrainer:
             float16); the losses stay float32. ``None``: no autocast.
         obs_scale: what maps observations to ``[0, 1]`` in ``L_T``; ``None``: 255 for uint8
             observations, else 1, decided per rollout (as :func:`~wrappers.compute_pome`).
+        compile_mode: ``"none"`` (eager) or a ``torch.compile`` mode (``"default"``): the
+            minibatch loss (the model's forward, ``L_T``, ``L_r`` and their sum, and its
+            backward) through ``torch.compile``; the optimizer step and the clip stay eager.
+            Models with per-rollout ``training_inputs`` (the frame model) stay eager.
 
     Attributes:
         model: the module trained.
@@ -81,6 +85,7 @@ class DynamicsModelTrainer:
         seed: int | None = None,
         autocast_dtype: torch.dtype | None = None,
         obs_scale: float | None = None,
+        compile_mode: str = "none",
     ) -> None:
         if not isinstance(model, nn.Module):
             raise TypeError(f"model must be a torch.nn.Module, got {type(model).__name__}")
@@ -105,6 +110,14 @@ class DynamicsModelTrainer:
         """The model's per-rollout inputs (see ``training_inputs``), kept between fits."""
         self._buffers: dict[int, torch.Tensor] = {}
         """One minibatch of each of those inputs, gathered, kept between minibatches."""
+        if not isinstance(compile_mode, str):
+            raise TypeError(f"compile_mode must be a str, got {type(compile_mode).__name__}")
+        self.compile_mode = compile_mode
+        self._minibatch_loss = self._loss
+        if compile_mode != "none":
+            # dynamic=None: a rollout whose valid count changes the last minibatch's size
+            # recompiles once with a dynamic batch dimension, not once per size.
+            self._minibatch_loss = torch.compile(self._loss, mode=compile_mode, dynamic=None)
 
     @property
     def lr(self) -> float:
@@ -165,7 +178,6 @@ class DynamicsModelTrainer:
         minibatch = max(1, math.ceil(count / self.minibatches))
         # A model may compute its training errors more cheaply than predict-then-compare,
         # and may prepare its per-sample inputs once per rollout (the frame model does).
-        training_errors = getattr(model, "training_errors", None)
         training_inputs = getattr(model, "training_inputs", None)
         errors_from = getattr(model, "training_errors_from", None)
         prepared: tuple[torch.Tensor, ...] | None = None
@@ -178,20 +190,15 @@ class DynamicsModelTrainer:
         for _ in range(self.epochs):
             order = indices[torch.randperm(count, generator=self.generator).to(indices.device)]
             for mb in order.split(minibatch):
-                with _autocast(obs.device, self.autocast_dtype):
-                    if prepared is not None:
+                if prepared is not None:
+                    with _autocast(obs.device, self.autocast_dtype):
                         rows = [self._gather(i, t, mb) for i, t in enumerate(prepared)]
                         errors, pred_reward = errors_from(*rows)
-                    elif training_errors is not None:
-                        errors, pred_reward = training_errors(
-                            obs[mb].float(), actions[mb], next_obs[mb]
-                        )
-                    else:
-                        pred_next, pred_reward = model(obs[mb].float(), actions[mb])
-                        errors = transition_errors(pred_next, next_obs[mb], obs_scale)
-                transition_loss = errors.float().mean()
-                reward_loss = (pred_reward.float().reshape(-1) - rewards[mb]).pow(2).mean()
-                loss = self.loss_coef * transition_loss + reward_loss
+                    loss = self._total(errors, pred_reward, rewards[mb])
+                else:
+                    loss = self._minibatch_loss(
+                        obs[mb], actions[mb], next_obs[mb], rewards[mb], obs_scale
+                    )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.max_grad_norm is not None:
@@ -199,6 +206,33 @@ class DynamicsModelTrainer:
                 optimizer.step()
                 losses.append(loss.detach())
         return float(torch.stack(losses).mean())
+
+    def _total(
+        self, errors: torch.Tensor, pred_reward: torch.Tensor, rewards: torch.Tensor
+    ) -> torch.Tensor:
+        """``c_T · L_T + L_r`` of a minibatch's per-sample errors and predicted rewards."""
+        transition_loss = errors.float().mean()
+        reward_loss = (pred_reward.float().reshape(-1) - rewards).pow(2).mean()
+        return self.loss_coef * transition_loss + reward_loss
+
+    def _loss(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        next_obs: torch.Tensor,
+        rewards: torch.Tensor,
+        obs_scale: float,
+    ) -> torch.Tensor:
+        """The loss of one gathered minibatch, by the model's ``training_errors`` or its
+        ``forward`` (what ``compile_mode`` compiles)."""
+        training_errors = getattr(self.model, "training_errors", None)
+        with _autocast(obs.device, self.autocast_dtype):
+            if training_errors is not None:
+                errors, pred_reward = training_errors(obs.float(), actions, next_obs)
+            else:
+                pred_next, pred_reward = self.model(obs.float(), actions)
+                errors = transition_errors(pred_next, next_obs, obs_scale)
+        return self._total(errors, pred_reward, rewards)
 
     def _gather(self, slot: int, source: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``source[index]`` written into a buffer kept for ``slot`` (same strides as source).

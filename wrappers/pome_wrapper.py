@@ -189,6 +189,8 @@ class PomeVectorWrapper(VectorWrapper):
         autoreset_mode: overrides ``env.metadata["autoreset_mode"]`` when the env has none.
         autocast_dtype: run the dynamics model under ``torch.autocast`` with this dtype
             (e.g. ``torch.bfloat16``); losses and all outputs stay float32. ``None``: fp32.
+        model_compile_mode: ``"none"`` or a ``torch.compile`` mode for the model's minibatch
+            loss in training (:class:`~wrappers.model_trainer.DynamicsModelTrainer`).
 
     Raises:
         ValueError: an argument is out of range, the target is unknown, the autoreset mode is
@@ -219,6 +221,7 @@ class PomeVectorWrapper(VectorWrapper):
         value_batch_size: int = 1024,
         autoreset_mode: AutoresetMode | None = None,
         autocast_dtype: torch.dtype | None = None,
+        model_compile_mode: str = "none",
     ) -> None:
         super().__init__(env)
         if not callable(value_fn):
@@ -286,6 +289,7 @@ class PomeVectorWrapper(VectorWrapper):
                 seed=seed,
                 autocast_dtype=self._autocast_dtype,
                 obs_scale=self._obs_scale,
+                compile_mode=model_compile_mode,
             )
             self._generator = self.trainer.generator
         else:

@@ -23,8 +23,9 @@ waits once per epoch when ``ppo.target_kl`` is set (its early stop reads the KL)
 its end, for all its statistics together.
 
 ``compile`` (``default`` or ``reduce-overhead``) runs the rollout's policy forward and the
-update's forward and loss through ``torch.compile``; the optimizer step and the backward's
-gradient clipping stay eager. The clip range reaches the compiled loss as a tensor, so its
+update's forward and loss through ``torch.compile`` (and the vector dynamics model's
+training loss, with ``default``); the optimizer step and the backward's gradient clipping
+stay eager. The clip range reaches the compiled loss as a tensor, so its
 annealing does not recompile it.
 """
 
@@ -46,9 +47,10 @@ from pome_cli.envs.factory import make_envs
 from pome_cli.envs.normalization import RolloutNormalization
 from pome_cli.learning.agents import ActorCritic, build_agent
 from pome_cli.learning.episodes import EpisodeStats
+from pome_cli.learning.host_policy import HostGaussianPolicy
 from pome_cli.learning.minibatch import MinibatchGather
 from pome_cli.learning.ppo_loss import PPOLoss, ppo_loss
-from pome_cli.learning.rollout import RolloutBuffers
+from pome_cli.learning.rollout import HostViews, RolloutBuffers
 from pome_cli.learning.timing import PhaseTimer, StepRate
 from pome_cli.learning.transfer import StepTransfer
 from pome_cli.runs import config as config_mod
@@ -195,6 +197,12 @@ class Trainer:
             action_dtype=self.action_dtype,
         )
         self.gather = MinibatchGather(self.autocast_dtype or torch.float32)
+        self.host_policy = (
+            HostGaussianPolicy(self.agent)
+            if cfg.host_rollout and HostGaussianPolicy.supports(self.agent, self.device)
+            else None
+        )
+        """The rollout's policy step in NumPy (``host_rollout``), or ``None``: in torch."""
         self.policy: Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]] = self.agent
         self.minibatch_loss: Callable[..., PPOLoss] = self._minibatch_loss
         if self.compile_mode != "none":
@@ -223,6 +231,8 @@ class Trainer:
             device=self.device,
             seed=self.seeds.wrapper_seed,
             autocast_dtype=self.autocast_dtype,
+            # Inductor without CUDA graphs: the model's losses are kept across minibatches.
+            model_compile_mode="none" if self.compile_mode == "none" else "default",
         )
 
     def autocast(self) -> contextlib.AbstractContextManager[Any]:
@@ -254,6 +264,7 @@ class Trainer:
                               if on))
             + f" | target {self.cfg.pome.target} | device {self.device} {self.precision}"
             + ("" if self.compile_mode == "none" else f" | compile {self.compile_mode}")
+            + ("" if self.host_policy is None else " | rollout policy in NumPy")
         )
 
     @staticmethod
@@ -456,9 +467,13 @@ class Trainer:
         """
         num_steps, num_envs = self.cfg.ppo.num_steps, self.cfg.env.num_envs
         info: dict[str, Any] = {}
+        host = None
+        if self.host_policy is not None:
+            self.host_policy.refresh()
+            host = HostViews.of(buffers)
         for step in range(num_steps):
             with timer.phase("policy"):
-                actions = self._act(next_obs, step, buffers)
+                actions = self._act(next_obs, step, buffers, host)
             with timer.phase("env"):
                 next_obs, _, _, _, info = self.envs.step(actions)
             timer.subtract("env", self.envs.last_step_wrapper_time_s)
@@ -467,12 +482,19 @@ class Trainer:
                 return None
         return next_obs, info
 
-    def _act(self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers) -> np.ndarray:
+    def _act(
+        self, next_obs: np.ndarray, step: int, buffers: RolloutBuffers,
+        host: HostViews | None = None,
+    ) -> np.ndarray:
         """Samples the policy at ``next_obs`` into step ``step`` of ``buffers``, hands its
         values ``V(s)`` to the wrapper, and returns the actions for the envs: Gaussian samples
         clipped to the action bounds (the buffer keeps them as drawn, for the ratio; the
-        wrapper records, and its dynamics model sees, the clipped action the env executes)."""
-        actions, values = self._sample(next_obs, step, buffers)
+        wrapper records, and its dynamics model sees, the clipped action the env executes).
+        ``host``: NumPy views of ``buffers`` for the NumPy policy step."""
+        if host is not None:
+            actions, values = self._sample_host(next_obs, step, host)
+        else:
+            actions, values = self._sample(next_obs, step, buffers)
         self.envs.provide_values(values)
         if self.action_bounds is not None:
             actions = np.clip(actions, *self.action_bounds)
@@ -497,6 +519,21 @@ class Trainer:
         buffers.logprobs[step] = logprob
         buffers.logits[step] = logits
         return self.transfer.download(action, value)
+
+    def _sample_host(
+        self, next_obs: np.ndarray, step: int, host: HostViews
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_sample` by :attr:`host_policy`: the same buffers filled (through their
+        NumPy views), the same noise drawn from the same generator."""
+        assert self.host_policy is not None
+        host.obs[step] = next_obs
+        shape = (self.cfg.env.num_envs, *self.action_shape)
+        noise = torch.randn(shape, generator=self.action_generator).numpy()
+        actions, logprobs, params, values = self.host_policy.step(host.obs[step], noise)
+        host.actions[step] = actions
+        host.logprobs[step] = logprobs
+        host.logits[step] = params
+        return actions, values
 
     def _mark_cudagraph_step(self) -> None:
         """Under ``compile=reduce-overhead``: the outputs of the previous call of a compiled

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["RolloutBuffers"]
+__all__ = ["HostViews", "RolloutBuffers"]
 
 
 @dataclass
@@ -64,3 +64,22 @@ class RolloutBuffers:
             logprobs=torch.zeros(shape, device=device),
             logits=torch.zeros((*shape, num_actions), device=device),
         )
+
+
+@dataclass
+class HostViews:
+    """NumPy views of CPU :class:`RolloutBuffers` (the same memory): what the NumPy policy
+    step writes, with no copy at the end of the rollout."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    logprobs: np.ndarray
+    logits: np.ndarray
+
+    @classmethod
+    def of(cls, buffers: RolloutBuffers) -> HostViews:
+        """Views of ``buffers``, which must be contiguous CPU tensors."""
+        tensors = (buffers.obs, buffers.actions, buffers.logprobs, buffers.logits)
+        if any(t.device.type != "cpu" or not t.is_contiguous() for t in tensors):
+            raise ValueError("HostViews needs contiguous CPU buffers")
+        return cls(*(t.numpy() for t in tensors))

@@ -59,8 +59,9 @@ DEVICES = ("auto", "cpu", "cuda")
 """``device``, besides ``cuda:N``."""
 VECTORIZATIONS = ("sync", "async")
 """``env.vectorization`` of Gymnasium envs."""
-COMPILE_MODES = ("none", "default", "reduce-overhead")
-"""``compile``: eager, ``torch.compile`` (inductor), or ``torch.compile`` with CUDA graphs."""
+COMPILE_MODES = ("none", "default", "reduce-overhead", "auto")
+"""``compile``: eager, ``torch.compile`` (inductor), ``torch.compile`` with CUDA graphs, or
+inductor where it can generate code (a C++ compiler on the CPU, Triton on CUDA), else eager."""
 
 
 @dataclass
@@ -209,8 +210,14 @@ class Config:
     compile: str = "none"
     """torch.compile of the rollout's policy forward and the update's forward and loss:
     'none' (eager), 'default' (inductor; about 35 s of compilation at the start on 2 CPU
-    cores, no faster than eager there) or 'reduce-overhead' (inductor with CUDA graphs; CUDA
-    only)."""
+    cores: no faster than eager for the Atari networks there, 1.7x for the MuJoCo MLPs),
+    'reduce-overhead' (inductor with CUDA graphs; CUDA only) or 'auto' ('default' where a C++
+    compiler and Python's headers, or on CUDA Triton, are found; else 'none')."""
+    host_rollout: bool = True
+    """CPU Gaussian MLP agents (the MuJoCo presets): the rollout's policy step (forward,
+    sample, log-probability) in NumPy on a copy of the weights taken at each rollout's start,
+    the same function to float32 rounding with a fraction of torch's per-step overhead
+    (docs/results/throughput/mujoco.md); false: in torch, compiled if ``compile`` says so."""
     env: EnvConfig = field(default_factory=EnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     pome: PomeConfig = field(default_factory=PomeConfig)

@@ -9,8 +9,11 @@ each for the duration of a ``with`` block that restores the previous setting.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import os
+import shutil
 import signal
+import sysconfig
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +24,7 @@ from pome_cli.runs.errors import UserError
 
 __all__ = [
     "StopFlag",
+    "can_compile",
     "cpu_cores",
     "native_bf16",
     "resolve_compile",
@@ -50,12 +54,27 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def resolve_compile(mode: str, device: torch.device) -> str:
-    """The ``compile`` mode for ``device``: ``reduce-overhead`` (CUDA graphs) needs CUDA.
+def can_compile(device: torch.device) -> bool:
+    """Whether ``torch.compile`` (inductor) can generate code for ``device`` here: on the CPU a
+    C++ compiler (``$CXX``, ``g++``, ``c++`` or ``clang++``) and Python's headers, on CUDA
+    Triton."""
+    if device.type == "cuda":
+        return importlib.util.find_spec("triton") is not None
+    compilers = [os.environ.get("CXX", ""), "g++", "c++", "clang++"]
+    has_compiler = any(name and shutil.which(name) for name in compilers)
+    headers = Path(sysconfig.get_paths()["include"]) / "Python.h"
+    return has_compiler and headers.is_file()
 
-    On another device it is refused with one line rather than silently compiled without the
-    graphs it asks for.
+
+def resolve_compile(mode: str, device: torch.device) -> str:
+    """The ``compile`` mode for ``device``: ``reduce-overhead`` (CUDA graphs) needs CUDA;
+    ``auto`` is ``default`` where :func:`can_compile`, else ``none`` (eager).
+
+    ``reduce-overhead`` on another device is refused with one line rather than silently
+    compiled without the graphs it asks for.
     """
+    if mode == "auto":
+        return "default" if can_compile(device) else "none"
     if mode == "reduce-overhead" and device.type != "cuda":
         raise UserError(
             f"compile=reduce-overhead captures CUDA graphs and needs a CUDA device, not "
