@@ -111,6 +111,8 @@ class RunData:
     note: str = ""
     episode_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bonus_size: dict[str, float] = field(default_factory=dict)
+    """The means over the run's iterations of :data:`BONUS_SIZE_COLUMNS` it logged."""
 
     @property
     def key(self) -> str:
@@ -126,6 +128,33 @@ class RunData:
         """Mean raw score of the last 100 finished games (NaN without any)."""
         n = self.final_games
         return float(np.mean(self.scores[-n:])) if n else float("nan")
+
+
+BONUS_SIZE_COLUMNS = {
+    "pome/bonus_to_td_ratio": "mean\\|bonus\\| / mean\\|δ\\|",
+    "pome/clip_share": "clip binds",
+    "pome/reward_discrepancy": "\\|r̂ − r\\|",
+    "pome/value_discrepancy": "γ\\|V(T̂) − V(s')\\|",
+}
+"""The bonus's size in ``metrics.csv`` and its column in the report."""
+
+
+def read_bonus_size(path: Path) -> dict[str, float]:
+    """The mean over iterations of each :data:`BONUS_SIZE_COLUMNS` column of the
+    ``metrics.csv`` at ``path`` that has finite values (older runs have none)."""
+    if not path.exists():
+        return {}
+    values: dict[str, list[float]] = {key: [] for key in BONUS_SIZE_COLUMNS}
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            for key, seen in values.items():
+                try:
+                    value = float(row.get(key) or "nan")
+                except ValueError:
+                    continue
+                if math.isfinite(value):
+                    seen.append(value)
+    return {key: float(np.mean(seen)) for key, seen in values.items() if seen}
 
 
 def read_episodes(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -160,6 +189,7 @@ def _load_run(path: Path, preset: str, env: str, seed: int, state: str | None,
     except UserError as exc:
         run.note = str(exc)
     run.episode_steps, run.scores = read_episodes(layout.episodes)
+    run.bonus_size = read_bonus_size(layout.metrics)
     if layout.is_finished():
         run.status = "finished"
     elif (not layout.checkpoints.exists() and state is None and run.total_steps
@@ -417,6 +447,26 @@ def markdown_table(cells: list[Cell], columns: dict[str, str]) -> str:
     return "\n".join(lines)
 
 
+def bonus_size_table(cells: list[Cell]) -> str | None:
+    """The bonus's size per env and preset (means over iterations, then over the finished
+    seeds that logged it); ``None`` when no finished run logged it."""
+    rows = []
+    for c in cells:
+        logged = [r for r in c.finished if r.bonus_size]
+        if not logged:
+            continue
+        means = []
+        for key in BONUS_SIZE_COLUMNS:
+            seen = [r.bonus_size[key] for r in logged if key in r.bonus_size]
+            means.append(f"{np.mean(seen):.4g}" if seen else "—")
+        rows.append("| " + " | ".join([c.env, c.preset, str(len(logged)), *means]) + " |")
+    if not rows:
+        return None
+    head = ["env", "preset", "seeds", *BONUS_SIZE_COLUMNS.values()]
+    return "\n".join(["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|",
+                      *rows])
+
+
 def unfinished_table(runs: list[RunData]) -> str:
     """The runs not averaged in, with their steps."""
     rest = sorted((r for r in runs if r.status != "finished"), key=lambda r: r.key)
@@ -615,6 +665,13 @@ def render_markdown(report: Report, sweep_dir: Path, plots: list[Path], out: Pat
     lines += ["", markdown_table(report.cells, report.columns), "", "## Win counts", ""]
     lines += [f"- ours: {w}" for w in report.wins] or ["- ours: no preset with a baseline"]
     lines += [f"- paper: {w}" for w in report.paper_wins]
+    bonus = bonus_size_table(report.cells)
+    if bonus is not None:
+        lines += ["", "## The bonus's size", "",
+                  "Means over each run's iterations, then over its finished seeds: the mean "
+                  "\\|bonus\\| over the mean \\|δ\\| of a rollout (at most α by the clip), the "
+                  "share of samples where the clip binds (\\|ε − ε̄\\| > \\|δ\\|), and ε's "
+                  "reward and value parts.", "", bonus]
     lines += ["", "## Runs not averaged in", "", unfinished_table(report.runs)]
     if plots:
         lines += ["", "## Plots", ""]
