@@ -155,23 +155,9 @@ def worker_raw_env(preset: str, env: str, steps: int, overrides: list[str]) -> d
             "peak_rss_mb": _peak_rss_mb()}
 
 
-def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str, Any]:
-    """SB3 PPO with rl-zoo3's Atari hyperparameters; times ``iterations`` rollout+update."""
-    try:
-        import ale_py
-        import gymnasium as gym
-        from stable_baselines3 import PPO
-        from stable_baselines3.common.callbacks import BaseCallback
-        from stable_baselines3.common.env_util import make_atari_env
-        from stable_baselines3.common.vec_env import VecFrameStack
-    except ImportError as exc:
-        return {"skipped": f"stable-baselines3 not installed ({exc.name})"}
-    from pome_cli.envs.factory import atari_rom_id
-
-    gym.register_envs(ale_py)
-    rom = atari_rom_id(env) or env
-    game = "".join(part.capitalize() for part in rom.split("_"))
-    vec = VecFrameStack(make_atari_env(f"{game}NoFrameskip-v4", n_envs=8, seed=0), n_stack=4)
+def _rollout_stamps() -> Any:
+    """An SB3 callback that records the time at each rollout's start (in ``.times``)."""
+    from stable_baselines3.common.callbacks import BaseCallback
 
     class Stamps(BaseCallback):
         def __init__(self) -> None:
@@ -184,13 +170,33 @@ def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str,
         def _on_step(self) -> bool:
             return True
 
+    return Stamps()
+
+
+def worker_sb3(env: str, iterations: int, warmup: int, device: str) -> dict[str, Any]:
+    """SB3 PPO with rl-zoo3's Atari hyperparameters; times ``iterations`` rollout+update."""
+    try:
+        import ale_py
+        import gymnasium as gym
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_atari_env
+        from stable_baselines3.common.vec_env import VecFrameStack
+    except ImportError as exc:
+        return {"skipped": f"stable-baselines3 not installed ({exc.name})"}
+    from pome_cli.envs.factory import atari_rom_id
+
+    gym.register_envs(ale_py)
+    rom = atari_rom_id(env) or env
+    game = "".join(part.capitalize() for part in rom.split("_"))
+    vec = VecFrameStack(make_atari_env(f"{game}NoFrameskip-v4", n_envs=8, seed=0), n_stack=4)
+
     def linear(value: float):
         return lambda progress: progress * value
 
     model = PPO("CnnPolicy", vec, n_steps=128, batch_size=256, n_epochs=4,
                 learning_rate=linear(2.5e-4), clip_range=linear(0.1), ent_coef=0.01,
                 vf_coef=0.5, device=device, verbose=0, seed=0)
-    stamps = Stamps()
+    stamps = _rollout_stamps()
     total = (warmup + iterations + 1) * 128 * 8
     model.learn(total_timesteps=total, callback=stamps)
     times = stamps.times[warmup:warmup + iterations + 1]
@@ -210,7 +216,6 @@ def worker_sb3_mujoco(env: str, iterations: int, warmup: int, device: str,
     try:
         import torch
         from stable_baselines3 import PPO
-        from stable_baselines3.common.callbacks import BaseCallback
         from stable_baselines3.common.env_util import make_vec_env
         from stable_baselines3.common.vec_env import VecNormalize
     except ImportError as exc:
@@ -221,23 +226,12 @@ def worker_sb3_mujoco(env: str, iterations: int, warmup: int, device: str,
     vec = VecNormalize(make_vec_env(env, n_envs=1, seed=0), norm_obs=True, norm_reward=True,
                        clip_obs=10.0, clip_reward=10.0, gamma=0.99)
 
-    class Stamps(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.times: list[float] = []
-
-        def _on_rollout_start(self) -> None:
-            self.times.append(time.perf_counter())
-
-        def _on_step(self) -> bool:
-            return True
-
     model = PPO("MlpPolicy", vec, n_steps=num_steps, batch_size=max(num_steps // 32, 2),
                 n_epochs=10 if num_steps == 2048 else 1,
                 learning_rate=lambda progress: progress * 3e-4, clip_range=0.2, ent_coef=0.0,
                 vf_coef=0.5, max_grad_norm=0.5, gamma=0.99, gae_lambda=0.95, device=device,
                 verbose=0, seed=0)
-    stamps = Stamps()
+    stamps = _rollout_stamps()
     total = (warmup + iterations + 1) * num_steps
     model.learn(total_timesteps=total, callback=stamps)
     times = stamps.times[warmup:warmup + iterations + 1]

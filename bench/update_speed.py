@@ -141,9 +141,9 @@ def record_rollout(trainer: Any) -> tuple[Any, dict[str, Any], list[Any]]:
     seen: list[Any] = []
     act = trainer._act
 
-    def recording_act(next_obs: Any, step: int, bufs: Any) -> Any:
+    def recording_act(next_obs: Any, step: int, bufs: Any, *rest: Any) -> Any:
         seen.append(next_obs.copy())
-        return act(next_obs, step, bufs)
+        return act(next_obs, step, bufs, *rest)
 
     trainer._act = recording_act
     next_obs, _ = trainer.envs.reset(seed=trainer.seeds.env_reset_seed(0))

@@ -93,6 +93,7 @@ def test_env_overlap_smoke():
         assert line is not None and "s per 16 agent steps" in line, proc.stdout
 
 
+@pytest.mark.slow  # about 45 s: three trainers and SB3, each compiling or importing MuJoCo
 def test_throughput_mujoco_smoke_with_the_sb3_peer(tmp_path: Path):
     pytest.importorskip("mujoco")
     pytest.importorskip("stable_baselines3")

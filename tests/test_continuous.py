@@ -19,9 +19,8 @@ from pome_cli.learning.learner import Trainer
 from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint, save_checkpoint
 from pome_cli.runs.run_dir import create_run_dir
-from pome_cli.runs.run_logger import RunLogger
 from tests.helpers import pome_in_process
-from tests.test_resume_state import stable
+from tests.test_resume_state import train_logged as train
 
 PENDULUM = ["env.id=Pendulum-v1", "env.max_episode_steps=50",
             "ppo.num_steps=32", "ppo.num_minibatches=4", "ppo.update_epochs=2",
@@ -33,18 +32,6 @@ would add seconds to each test; the MuJoCo smoke test below runs the preset's co
 def pendulum_cfg(iterations: int, num_envs: int = 2) -> config_mod.Config:
     return config_mod.resolve("mujoco-pome", [
         *PENDULUM, f"env.num_envs={num_envs}", f"ppo.total_timesteps={32 * num_envs * iterations}"])
-
-
-def train(trainer: Trainer, run_dir: Path, rows: list[dict[str, Any]] | None = None,
-          max_iterations: int | None = None, resume_step: int | None = None) -> None:
-    logger = RunLogger(run_dir, config=config_mod.to_dict(trainer.cfg), run_name=run_dir.name,
-                       tensorboard=False, resume_step=resume_step)
-    try:
-        trainer.train(run_dir, logger, max_iterations=max_iterations,
-                      on_iteration=None if rows is None else lambda m: rows.append(stable(m)),
-                      recent_scores=logger.recent_scores())
-    finally:
-        logger.close()
 
 
 # ------------------------------------------------------------------------ actions

@@ -25,6 +25,7 @@ def rollout(k: int = 96) -> Rollout:
         truncated=torch.zeros(k, 1, dtype=torch.bool), valid=valid, values=torch.zeros(k, 1))
 
 
+@pytest.mark.slow  # inductor's compilation: 15-45 s on 2 cores
 @pytest.mark.skipif(not can_compile(torch.device("cpu")), reason="no C++ compiler here")
 def test_compiled_model_training_is_eager_training() -> None:
     torch.manual_seed(0)

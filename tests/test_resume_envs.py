@@ -17,26 +17,12 @@ from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import load_checkpoint
 from pome_cli.runs.config import EnvConfig
 from pome_cli.runs.run_dir import create_run_dir
-from pome_cli.runs.run_logger import RunLogger
-from tests.test_resume_state import stable
+from tests.test_resume_state import train_logged as train
 
 ITERATIONS, PAUSE = 4, 2
 # Short episodes end inside rollouts, so that games are in progress at the pause.
 OVERRIDES = ["env.num_envs=2", "ppo.num_steps=16", "env.max_episode_steps=40",
              f"ppo.total_timesteps={32 * ITERATIONS}"]
-
-
-def train(trainer: Trainer, run_dir: Path, rows: list[dict[str, Any]],
-          max_iterations: int | None = None, resume_step: int | None = None) -> None:
-    logger = RunLogger(run_dir, config=config_mod.to_dict(trainer.cfg), run_name=run_dir.name,
-                       tensorboard=False, resume_step=resume_step)
-    try:
-        # As pome run does: the recent-score display starts from the games already logged.
-        trainer.train(run_dir, logger, max_iterations=max_iterations,
-                      on_iteration=lambda m: rows.append(stable(m)),
-                      recent_scores=logger.recent_scores())
-    finally:
-        logger.close()
 
 
 def test_a_resumed_cartpole_run_is_the_uninterrupted_run(tmp_path: Path) -> None:

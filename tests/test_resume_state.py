@@ -110,6 +110,19 @@ def new_logger(run_dir: Path, trainer: Trainer, resume_step: int | None = None) 
                      tensorboard=False, resume_step=resume_step)
 
 
+def train_logged(trainer: Trainer, run_dir: Path, rows: list[dict[str, Any]] | None = None,
+                 max_iterations: int | None = None, resume_step: int | None = None) -> None:
+    """Trains as ``pome run`` does (the recent-score display starts from the games already
+    logged), appending each iteration's :func:`stable` metrics to ``rows``."""
+    logger = new_logger(run_dir, trainer, resume_step)
+    try:
+        trainer.train(run_dir, logger, max_iterations=max_iterations,
+                      on_iteration=None if rows is None else lambda m: rows.append(stable(m)),
+                      recent_scores=logger.recent_scores())
+    finally:
+        logger.close()
+
+
 # The load side, in a fresh interpreter: a new Trainer from the checkpoint's config, its
 # state before and after load_state_dict, then one more iteration in a run dir of its own.
 CHILD = """
