@@ -14,9 +14,11 @@ ENV PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1 \
     MUJOCO_GL=egl
 
-# EGL for MuJoCo's off-screen rendering (`pome eval --video` on a MuJoCo env).
+# EGL for MuJoCo's off-screen rendering (`pome eval --video` on a MuJoCo env), and a C++
+# compiler for torch.compile's CPU kernels (`compile: auto` of the mujoco-* presets; without
+# one they run eager: the update about twice as slow).
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1 \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1 g++ \
     && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/pome
