@@ -59,3 +59,32 @@ def test_the_report_gives_the_bonus_size_of_the_runs_that_logged_it(tmp_path: Pa
     assert len(rows) % 2 == 0
     assert "| HalfCheetah-v4 | mujoco-pome | 2 | 0.03 | 0.25 | — | 0.5 |" in section
     assert "mujoco-ppo" not in section
+
+
+def test_a_report_combines_directories_and_refuses_a_run_in_two(tmp_path: Path) -> None:
+    from tests.helpers import pome_in_process
+
+    ppo, pome = tmp_path / "ppo", tmp_path / "pome"
+    source = COMMITTED / "mujoco-ppo" / "HalfCheetah-v4" / "seed1"
+    shutil.copytree(source, ppo / "mujoco-ppo" / "HalfCheetah-v4" / "seed1")
+    shutil.copytree(source, pome / "mujoco-pome" / "HalfCheetah-v4" / "seed1")
+    config = pome / "mujoco-pome" / "HalfCheetah-v4" / "seed1" / "config.yaml"
+    config.write_text(config.read_text().replace("  target: model_free", "  target: pome"))
+    out = tmp_path / "report"
+    code, stdout, err = pome_in_process("report", str(pome), str(ppo), "--out", str(out))
+    assert code == 0, err
+    text = (out / "report.md").read_text()
+    assert text.startswith(f"# Sweep report: {pome.as_posix()}, {ppo.as_posix()}\n")
+    # PPO (the baseline) first, though its directory came second; POME against it.
+    table = text.split("| env |", 1)[1].split("\n\n", 1)[0]
+    assert table.index("mujoco-ppo") < table.index("mujoco-pome")
+    assert "+0.0% vs mujoco-ppo" in table  # the same scores: no difference
+    # Several directories need --out; the same run in two of them is refused; one line each.
+    code, _, err = pome_in_process("report", str(pome), str(ppo))
+    assert code == 2 and err.strip().splitlines() == [
+        "error: a report of several directories needs --out (where report.md goes)"]
+    shutil.copytree(source, pome / "mujoco-ppo" / "HalfCheetah-v4" / "seed1")
+    code, _, err = pome_in_process("report", str(pome), str(ppo), "--out", str(tmp_path / "x"))
+    (line,) = err.strip().splitlines()
+    assert code == 2 and "mujoco-ppo/HalfCheetah-v4/seed1 is in both" in line
+    assert not (tmp_path / "x").exists()

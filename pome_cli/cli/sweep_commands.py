@@ -75,17 +75,22 @@ def sweep(
 
 
 def report(
-    sweep_dir: Path = typer.Argument(..., metavar="DIR", help="A directory made by pome sweep."),
+    sweep_dirs: list[Path] = typer.Argument(
+        ..., metavar="DIR...",
+        help="Directories made by pome sweep, or committed result folders of their run "
+             "directories; several are combined into one report.",
+    ),
     paper: str = typer.Option(
         "auto", "--paper",
         help="The paper's columns: table1, table2, none, or auto (those matching the presets).",
     ),
     out: Path | None = typer.Option(
-        None, "--out", help="Where report.md, report.csv and plots/ go (default: DIR)."
+        None, "--out",
+        help="Where report.md, report.csv and plots/ go (default: DIR; needed for several).",
     ),
 ) -> None:
     """Final scores over seeds, next to the paper's tables; win counts; plots."""
     from pome_cli.experiments.report import write_report
 
-    result = write_report(sweep_dir, paper=paper, out=out)
+    result = write_report(sweep_dirs, paper=paper, out=out)
     typer.echo(result.text)

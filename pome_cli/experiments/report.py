@@ -26,6 +26,7 @@ import io
 import math
 import re
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
@@ -631,11 +632,53 @@ def write_plots(cells: list[Cell], out: Path) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------- report
-def build_report(sweep_dir: Path, paper: str = "auto") -> Report:
-    """Reads a sweep directory and computes the report (writes nothing)."""
+SweepDirs = Path | str | Sequence[Path | str]
+"""One sweep directory, or several whose runs one report combines."""
+
+
+def _as_dirs(sweep_dirs: SweepDirs) -> list[Path]:
+    if isinstance(sweep_dirs, (str, Path)):
+        return [Path(sweep_dirs)]
+    dirs = [Path(d) for d in sweep_dirs]
+    if not dirs:
+        raise UserError("no directory given")
+    return dirs
+
+
+def combined_runs(sweep_dirs: SweepDirs) -> tuple[list[RunData], list[str]]:
+    """The runs of one or more sweep directories (or committed result folders) and the
+    preset order: each directory's, in the order given, baselines first among the rest.
+
+    The same (preset, env, seed) in two directories is refused: one report cannot say which
+    of the two runs is the seed's.
+    """
+    dirs = _as_dirs(sweep_dirs)
+    if len(dirs) == 1:
+        return find_runs(dirs[0])
+    runs: list[RunData] = []
+    where: dict[str, Path] = {}
+    order: list[str] = []
+    for sweep_dir in dirs:
+        found, found_order = find_runs(sweep_dir)
+        for run in found:
+            if run.key in where:
+                raise UserError(
+                    f"{run.key} is in both {where[run.key]} and {sweep_dir}: one report takes "
+                    "each (preset, env, seed) once; leave one of the directories out"
+                )
+            where[run.key] = sweep_dir
+            runs.append(run)
+        order += [p for p in found_order if p not in order]
+    baselines = {r.preset for r in runs if r.target == "model_free"}
+    order.sort(key=lambda p: p not in baselines)  # stable: the given order within each group
+    return runs, order
+
+
+def build_report(sweep_dirs: SweepDirs, paper: str = "auto") -> Report:
+    """Reads one or more sweep directories and computes the report (writes nothing)."""
     if paper not in PAPER_CHOICES:
         raise UserError(f"--paper must be one of {', '.join(PAPER_CHOICES)}, got {paper!r}")
-    runs, order = find_runs(sweep_dir)
+    runs, order = combined_runs(sweep_dirs)
     envs = _env_order({r.env for r in runs})
     columns = paper_columns(paper, order)
     if paper == "auto" and not any(e in paper_table("table1") for e in envs):
@@ -644,11 +687,12 @@ def build_report(sweep_dir: Path, paper: str = "auto") -> Report:
     return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns)
 
 
-def render_markdown(report: Report, sweep_dir: Path, plots: list[Path], out: Path) -> str:
+def render_markdown(report: Report, sweep_dirs: SweepDirs, plots: list[Path], out: Path) -> str:
     """The text of ``report.md``."""
     finished = sum(r.status == "finished" for r in report.runs)
+    names = ", ".join(d.as_posix() for d in _as_dirs(sweep_dirs))
     lines = [
-        f"# Sweep report: {sweep_dir}",
+        f"# Sweep report: {names}",
         "",
         f"{finished} of {len(report.runs)} runs finished. A seed's final score is the mean "
         f"raw score of its last {LAST_GAMES} finished games (fewer where fewer finished: "
@@ -679,16 +723,21 @@ def render_markdown(report: Report, sweep_dir: Path, plots: list[Path], out: Pat
     return "\n".join(lines) + "\n"
 
 
-def write_report(sweep_dir: Path, *, paper: str = "auto", out: Path | None = None) -> Report:
-    """``pome report``: writes report.md, report.csv and the plots; returns the report."""
+def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None = None) -> Report:
+    """``pome report``: writes report.md, report.csv and the plots; returns the report.
+
+    ``out`` defaults to the directory when there is one; several need it.
+    """
     from pome_cli.runs.checkpoint import atomic_write_text
 
-    sweep_dir = Path(sweep_dir)
-    report = build_report(sweep_dir, paper)
-    out = Path(out) if out is not None else sweep_dir
+    dirs = _as_dirs(sweep_dirs)
+    if out is None and len(dirs) > 1:
+        raise UserError("a report of several directories needs --out (where report.md goes)")
+    report = build_report(dirs, paper)
+    out = Path(out) if out is not None else dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(report.cells, out)
-    atomic_write_text(out / "report.md", render_markdown(report, sweep_dir, plots, out))
+    atomic_write_text(out / "report.md", render_markdown(report, dirs, plots, out))
     atomic_write_text(out / "report.csv", csv_text(report.cells))
     report.files = [out / "report.md", out / "report.csv", *plots]
     summary = [markdown_table(report.cells, report.columns), ""]
