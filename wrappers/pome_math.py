@@ -61,6 +61,7 @@ equation.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -237,6 +238,13 @@ def generalized_advantages(
     forced steps gets ``Â_t = δ_t + λ γ^{m+1} Â_{t+m+1}`` (``δ_t`` over the semi-MDP step,
     :func:`through_forced_steps`).
     """
+    if deltas.device.type == "cpu" and not deltas.requires_grad:
+        # The same recursion, operation for operation, on NumPy views: a step of it on a few
+        # envs costs a few NumPy calls instead of a dozen torch dispatches.
+        return torch.from_numpy(_generalized_advantages_numpy(
+            deltas.detach().numpy(), episode_continues.numpy(), valid.numpy(), gamma,
+            gae_lambda, None if forced is None else forced.numpy(),
+        ))
     advantages = torch.zeros_like(deltas)
     carry = torch.zeros_like(deltas[0])
     keep = episode_continues.to(deltas.dtype)
@@ -252,6 +260,37 @@ def generalized_advantages(
         advantage = decision[t] * (deltas[t] + gamma * gae_lambda * keep[t] * carry)
         advantages[t] = advantage
         carry = advantage + passing[t] * gamma * keep[t] * carry
+    return advantages
+
+
+def _generalized_advantages_numpy(
+    deltas: np.ndarray,
+    episode_continues: np.ndarray,
+    valid: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+    forced: np.ndarray | None,
+) -> np.ndarray:
+    """:func:`generalized_advantages` on NumPy arrays, in the same order of operations (so
+    the same float32 numbers)."""
+    dtype = deltas.dtype
+    advantages = np.zeros_like(deltas)
+    carry = np.zeros_like(deltas[0])
+    keep = episode_continues.astype(dtype)
+    mask = valid.astype(dtype)
+    coef = dtype.type(gamma * gae_lambda)
+    if forced is None:
+        for t in reversed(range(deltas.shape[0])):
+            carry = mask[t] * (deltas[t] + coef * keep[t] * carry)
+            advantages[t] = carry
+        return advantages
+    passing = (forced.astype(bool) & valid.astype(bool)).astype(dtype)
+    decision = mask * (dtype.type(1.0) - passing)
+    discount = dtype.type(gamma)
+    for t in reversed(range(deltas.shape[0])):
+        advantage = decision[t] * (deltas[t] + coef * keep[t] * carry)
+        advantages[t] = advantage
+        carry = advantage + passing[t] * discount * keep[t] * carry
     return advantages
 
 
