@@ -223,7 +223,8 @@ def test_a_short_mujoco_run_trains_and_evaluates(tmp_path: Path) -> None:
     code, _, err = pome_in_process(
         "run", "--preset", "mujoco-pome", "--env", "Hopper-v4", "--total-timesteps", "512",
         "--run-dir", str(run_dir), "ppo.num_steps=256", "ppo.num_minibatches=4",
-        "ppo.update_epochs=2", "pome.model_epochs=2", "pome.model_minibatches=4")
+        "ppo.update_epochs=2", "pome.model_epochs=2", "pome.model_minibatches=4",
+        "compile=none")  # the preset's compile: the slow tests (tests/test_model_compile.py)
     assert code == 0, err
     metrics = (run_dir / "metrics.csv").read_text().splitlines()
     assert len(metrics) == 3

@@ -45,3 +45,19 @@ def test_compile_mode_must_be_a_string() -> None:
     model = build_dynamics_model(spaces.Box(-1, 1, (5,), np.float32), spaces.Discrete(2))
     with pytest.raises(TypeError, match="compile_mode"):
         DynamicsModelTrainer(model, compile_mode=None)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow  # compiles the policy loss and the model loss
+@pytest.mark.skipif(not can_compile(torch.device("cpu")), reason="no C++ compiler here")
+def test_the_mujoco_preset_as_shipped_compiles_and_trains(tmp_path) -> None:
+    pytest.importorskip("mujoco")
+    from tests.helpers import pome_in_process
+
+    run_dir = tmp_path / "hopper"
+    code, out, err = pome_in_process(
+        "run", "--preset", "mujoco-pome", "--env", "Hopper-v4", "--total-timesteps", "512",
+        "--run-dir", str(run_dir), "ppo.num_steps=256", "ppo.num_minibatches=4",
+        "ppo.update_epochs=2", "pome.model_epochs=2", "pome.model_minibatches=4")
+    assert code == 0, err
+    assert "compile default" in out + err and "rollout policy in NumPy" in out + err
+    assert len((run_dir / "metrics.csv").read_text().splitlines()) == 3

@@ -71,7 +71,7 @@ def test_a_report_combines_directories_and_refuses_a_run_in_two(tmp_path: Path) 
     config = pome / "mujoco-pome" / "HalfCheetah-v4" / "seed1" / "config.yaml"
     config.write_text(config.read_text().replace("  target: model_free", "  target: pome"))
     out = tmp_path / "report"
-    code, stdout, err = pome_in_process("report", str(pome), str(ppo), "--out", str(out))
+    code, _, err = pome_in_process("report", str(pome), str(ppo), "--out", str(out))
     assert code == 0, err
     text = (out / "report.md").read_text()
     assert text.startswith(f"# Sweep report: {pome.as_posix()}, {ppo.as_posix()}\n")
