@@ -27,6 +27,31 @@ SCALAR_FIELDS = (
 """The scalars of ``info["pome"]`` that :func:`paper_quantities` computes."""
 
 
+def advantage_sums(
+    deltas: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    valid: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+) -> np.ndarray:
+    """``Â_t = Σ_j (γλ)^j δ_{t+j}`` summed directly (no recursion) until the episode or the
+    rollout ends; zero where ``valid`` is False."""
+    k, n = deltas.shape
+    advantages = np.zeros((k, n))
+    for t in range(k):
+        for i in range(n):
+            if not valid[t, i]:
+                continue
+            total = 0.0
+            for j in range(k - t):
+                total += (gamma * gae_lambda) ** j * deltas[t + j, i]
+                if terminated[t + j, i] or truncated[t + j, i]:
+                    break
+            advantages[t, i] = total
+    return advantages
+
+
 def paper_quantities(
     d: dict[str, np.ndarray],
     value_np: ValueNp,
@@ -58,17 +83,7 @@ def paper_quantities(
     reward_part = np.abs(pred_reward - rewards)
     value_part = gamma * not_terminal * np.abs(pred_next_values - next_values)
 
-    advantages = np.zeros((k, n))
-    for t in range(k):
-        for i in range(n):
-            if not valid[t, i]:
-                continue
-            total = 0.0
-            for j in range(k - t):
-                total += (gamma * gae_lambda) ** j * delta_pome[t + j, i]
-                if terminated[t + j, i] or truncated[t + j, i]:
-                    break
-            advantages[t, i] = total
+    advantages = advantage_sums(delta_pome, terminated, truncated, valid, gamma, gae_lambda)
 
     # L_T = ‖s_{t+1} − T̂(s_t, a_t)‖²: the squared error summed over the state.
     transition_err = ((pred_next - d["next_obs"]) ** 2).reshape(k, n, -1).sum(axis=-1)

@@ -27,6 +27,7 @@ import torch
 from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from tests.paper_reference import advantage_sums
 from tests.toy_envs import JUNK, Schedule, ToyVectorEnv
 from wrappers import PomeVectorWrapper
 
@@ -255,7 +256,6 @@ def reference(
     """The paper's quantities of one rollout in float64, straight from the equations."""
     obs, actions, rewards = d["obs"], d["actions"], d["rewards"]
     terminated, truncated, valid = d["terminated"], d["truncated"], d["valid"]
-    k, n = rewards.shape
     not_terminal = 1.0 - terminated.astype(np.float64)
     values = value_np(obs)
     q_f = rewards + GAMMA * not_terminal * value_np(d["next"])
@@ -271,17 +271,7 @@ def reference(
         bonus = np.zeros_like(delta)
         deltas = q_b - values
         median = float("nan")
-    advantages = np.zeros((k, n))
-    for t in range(k):
-        for i in range(n):
-            if not valid[t, i]:
-                continue
-            total = 0.0
-            for j in range(k - t):
-                total += (GAMMA * GAE_LAMBDA) ** j * deltas[t + j, i]
-                if terminated[t + j, i] or truncated[t + j, i]:
-                    break
-            advantages[t, i] = total
+    advantages = advantage_sums(deltas, terminated, truncated, valid, GAMMA, GAE_LAMBDA)
     return {
         "advantages": advantages,
         "returns": advantages + values,
