@@ -60,9 +60,11 @@ def paper_quantities(
     gamma: float,
     gae_lambda: float,
     alpha: float,
+    clip: bool = True,
 ) -> dict[str, Any]:
     """Every quantity of the rollout ``d`` (``obs``, ``actions``, ``rewards``, ``next_obs``,
-    ``terminated``, ``truncated``, ``valid``; ``(k, n, ...)``) straight from the equations."""
+    ``terminated``, ``truncated``, ``valid``; ``(k, n, ...)``) straight from the equations;
+    ``clip=False`` drops the bonus's clip to ``±|δ|`` (the ablation)."""
     obs, actions, rewards = d["obs"], d["actions"], d["rewards"]
     terminated, truncated, valid = d["terminated"], d["truncated"], d["valid"]
     k, n = rewards.shape
@@ -78,7 +80,7 @@ def paper_quantities(
     eps = np.abs(q_b - q_f)
     median = float(np.median(eps[valid]))
     bound = np.abs(delta)
-    bonus = alpha * np.clip(eps - median, -bound, bound)
+    bonus = alpha * (np.clip(eps - median, -bound, bound) if clip else eps - median)
     delta_pome = delta + bonus
     reward_part = np.abs(pred_reward - rewards)
     value_part = gamma * not_terminal * np.abs(pred_next_values - next_values)

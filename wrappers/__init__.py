@@ -17,7 +17,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from wrappers.choices import FRAME_PREDICTIONS, TARGETS
+from wrappers.choices import FRAME_PREDICTIONS, MODEL_OBJECTIVES, TARGETS
 
 # Names load on first use (PEP 562), so that ``wrappers.choices`` is importable without torch.
 _LAZY = {
@@ -33,7 +33,7 @@ _LAZY = {
     "compute_pome": "wrappers.pome_core",
 }
 
-__all__ = ["FRAME_PREDICTIONS", "TARGETS", *_LAZY]
+__all__ = ["FRAME_PREDICTIONS", "MODEL_OBJECTIVES", "TARGETS", *_LAZY]
 
 
 def __getattr__(name: str) -> Any:

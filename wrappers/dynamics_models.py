@@ -301,6 +301,8 @@ class FrameDynamicsModel(nn.Module):
     * reward head: ``Linear(hidden_channels·20·20, 1)`` on the hidden layer's features,
       detached: the reward loss trains the head alone, so that the transition loss
       ``c_T·L_T`` alone shapes the one hidden layer (see :func:`detached_features`);
+      ``detach_reward=False`` lets its gradient through (the model of before the fidelity
+      fix: :data:`wrappers.choices.MODEL_OBJECTIVES`);
     * a skip from the input: the frame head's output is added, before the sigmoid, to
       ``logit(f)`` of the frame ``f`` that the predicted one follows (``logit`` clamped at
       ``1e-3``), so the untrained model predicts "nothing moves" and learns the changes.
@@ -341,6 +343,7 @@ class FrameDynamicsModel(nn.Module):
         kernel_size: int = 8,
         stride: int = 4,
         layout: str = "CHW",
+        detach_reward: bool = True,
     ) -> None:
         super().__init__()
         if predict not in FRAME_PREDICTIONS:
@@ -358,6 +361,7 @@ class FrameDynamicsModel(nn.Module):
             )
         self.obs_shape = tuple(obs_shape)
         self.layout = layout
+        self.detach_reward = _check_bool("detach_reward", detach_reward)
         self.frame_shape = (channels, height, width)
         """One stack's shape as the convolutions see it, ``(C, H, W)``, whatever the layout."""
         self.num_actions = num_actions
@@ -414,12 +418,12 @@ class FrameDynamicsModel(nn.Module):
         return F.relu(h, inplace=True)
 
     def _reward(self, h: torch.Tensor) -> torch.Tensor:
-        """``r̂`` from the detached hidden features, ``(B,)``.
+        """``r̂`` from the hidden features (detached unless ``detach_reward`` is off), ``(B,)``.
 
         A channels-last ``h`` is read in its own memory order with the head's weight
         permuted to match (the same dot product), instead of copied to ``(C, H, W)`` order.
         """
-        features = h.detach()
+        features = h.detach() if self.detach_reward else h
         if features.is_contiguous() or not features.is_contiguous(
             memory_format=torch.channels_last
         ):
@@ -616,7 +620,8 @@ class GridDynamicsModel(nn.Module):
     ``Conv2d(hidden_channels, C, 3, padding 1)`` plus a skip from the input, ``k_c·(s − ½)``
     with a learned ``k_c`` per channel (initially 6), then a sigmoid; the reward head is
     ``Linear(hidden_channels·H·W, 1)`` on the detached hidden features (the reward loss
-    trains the head alone, as in :class:`FrameDynamicsModel`). Unlike frame stacks, no part of
+    trains the head alone, as in :class:`FrameDynamicsModel`; ``detach_reward=False`` lets
+    its gradient through). Unlike frame stacks, no part of
     the next grid is known, so all of it is predicted. Output layout: ``(B, H, W, C)`` in
     ``[0, 1]``.
 
@@ -627,11 +632,17 @@ class GridDynamicsModel(nn.Module):
     """
 
     def __init__(
-        self, obs_shape: tuple[int, int, int], num_actions: int, *, hidden_channels: int = 16
+        self,
+        obs_shape: tuple[int, int, int],
+        num_actions: int,
+        *,
+        hidden_channels: int = 16,
+        detach_reward: bool = True,
     ) -> None:
         super().__init__()
         height, width, channels = obs_shape
         self.obs_shape = tuple(obs_shape)
+        self.detach_reward = _check_bool("detach_reward", detach_reward)
         self.num_actions = num_actions
         self.hidden = nn.Conv2d(channels + num_actions, hidden_channels, 3, padding=1)
         self.grid_head = nn.Conv2d(hidden_channels, channels, 3, padding=1)
@@ -648,7 +659,8 @@ class GridDynamicsModel(nn.Module):
         h = F.relu(self.hidden(torch.cat([x, planes], dim=1)))
         logits = self.grid_head(h) + self.skip_scale[None, :, None, None] * (x - 0.5)
         grid = torch.sigmoid(logits).permute(0, 2, 3, 1)
-        reward = self.reward_head(detached_features(h)).squeeze(-1)
+        features = detached_features(h) if self.detach_reward else h.flatten(1)
+        reward = self.reward_head(features).squeeze(-1)
         return grid, reward
 
 
@@ -658,7 +670,8 @@ class VectorDynamicsModel(nn.Module):
     Input: ``[s_t, one_hot(a_t)]`` (or the raw action vector for ``Box`` actions); two hidden
     layers of ``hidden_size`` with tanh; heads for the change ``s_{t+1} − s_t`` (the model
     predicts the change, which is small and centred, and adds ``s_t`` back) and for ``r̂``,
-    the latter on the detached hidden features (the reward loss trains the head alone).
+    the latter on the detached hidden features (the reward loss trains the head alone;
+    ``detach_reward=False`` lets its gradient through).
     """
 
     def __init__(
@@ -668,8 +681,10 @@ class VectorDynamicsModel(nn.Module):
         *,
         discrete_actions: bool,
         hidden_size: int = 64,
+        detach_reward: bool = True,
     ) -> None:
         super().__init__()
+        self.detach_reward = _check_bool("detach_reward", detach_reward)
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.discrete_actions = discrete_actions
@@ -690,7 +705,14 @@ class VectorDynamicsModel(nn.Module):
         else:
             a = actions.to(obs.dtype).reshape(obs.shape[0], -1)
         h = self.body(torch.cat([obs, a], dim=-1))
-        return obs + self.delta_head(h), self.reward_head(detached_features(h)).squeeze(-1)
+        features = detached_features(h) if self.detach_reward else h
+        return obs + self.delta_head(h), self.reward_head(features).squeeze(-1)
+
+
+def _check_bool(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+    return value
 
 
 def _is_channels_first_image(space: spaces.Box) -> bool:
@@ -731,8 +753,13 @@ def build_dynamics_model(
     action_space: spaces.Space,
     *,
     frame_prediction: str = "newest",
+    detach_reward: bool = True,
 ) -> nn.Module:
     """The default ``(r̂, T̂)`` model for one env's observation and action spaces.
+
+    ``detach_reward`` (every model): the reward head reads the transition's hidden features
+    without gradient (the paper's objective), or, ``False``, with it (the model of before the
+    fidelity fix).
 
     * ``(H, W, C)`` binary grids (bool, or ``low = 0, high = 1``) of at most 32×32 with a
       ``Discrete`` action (MinAtar's ``(10, 10, C)``): :class:`GridDynamicsModel`;
@@ -757,11 +784,13 @@ def build_dynamics_model(
     if len(observation_space.shape) == 1:
         if discrete:
             return VectorDynamicsModel(
-                observation_space.shape[0], int(action_space.n), discrete_actions=True
+                observation_space.shape[0], int(action_space.n), discrete_actions=True,
+                detach_reward=detach_reward,
             )
         if isinstance(action_space, spaces.Box) and len(action_space.shape) == 1:
             return VectorDynamicsModel(
-                observation_space.shape[0], action_space.shape[0], discrete_actions=False
+                observation_space.shape[0], action_space.shape[0], discrete_actions=False,
+                detach_reward=detach_reward,
             )
         raise ValueError(
             f"the default dynamics model cannot handle the action space {action_space}; "
@@ -775,14 +804,18 @@ def build_dynamics_model(
     # Binary grids first: MinAtar's (10, 10, C) grids, as bool or as 0/1 uint8 with C = 10
     # (Seaquest), would otherwise pass for 10 channels-first frames of 10 × C pixels.
     if _is_small_grid(observation_space):
-        return GridDynamicsModel(observation_space.shape, int(action_space.n))
+        return GridDynamicsModel(
+            observation_space.shape, int(action_space.n), detach_reward=detach_reward
+        )
     if _is_channels_first_image(observation_space):
         return FrameDynamicsModel(
-            observation_space.shape, int(action_space.n), predict=frame_prediction
+            observation_space.shape, int(action_space.n), predict=frame_prediction,
+            detach_reward=detach_reward,
         )
     if _is_channels_last_image(observation_space):
         return FrameDynamicsModel(
-            observation_space.shape, int(action_space.n), predict=frame_prediction, layout="HWC"
+            observation_space.shape, int(action_space.n), predict=frame_prediction, layout="HWC",
+            detach_reward=detach_reward,
         )
     raise ValueError(
         f"the default dynamics model cannot handle observations of shape "

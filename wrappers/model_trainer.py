@@ -14,6 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from wrappers.choices import MODEL_OBJECTIVES
 from wrappers.pome_core import (
     Rollout,
     _autocast,
@@ -60,6 +61,12 @@ class DynamicsModelTrainer:
             float16); the losses stay float32. ``None``: no autocast.
         obs_scale: what maps observations to ``[0, 1]`` in ``L_T``; ``None``: 255 for uint8
             observations, else 1, decided per rollout (as :func:`~wrappers.compute_pome`).
+        objective: one of :data:`~wrappers.choices.MODEL_OBJECTIVES`: ``"paper"`` trains on
+            ``c_T · L_T + L_r`` as above; ``"reward_driven"`` (the objective of before the
+            fidelity fix, not the paper's) on ``c_T · (L_T/cells + L_r)``, ``L_T/cells`` the
+            per-cell mean (``cells`` the elements of one observation), so that ``L_r`` is the
+            larger term. Whether ``L_r`` reaches the transition's hidden layer is the model's
+            business (the default models' ``detach_reward``).
         compile_mode: ``"none"`` (eager) or a ``torch.compile`` mode (``"default"``): the
             minibatch loss (the model's forward, ``L_T``, ``L_r`` and their sum, and its
             backward) through ``torch.compile``; the optimizer step and the clip stay eager.
@@ -69,8 +76,8 @@ class DynamicsModelTrainer:
         model: the module trained.
         optimizer: its Adam optimizer, or ``None`` when it has no trainable parameters.
         generator: the CPU generator that shuffles the minibatches.
-        epochs, minibatches, loss_coef, max_grad_norm, autocast_dtype, obs_scale: as given;
-            a learner may change them between rollouts.
+        epochs, minibatches, loss_coef, max_grad_norm, autocast_dtype, obs_scale, objective:
+            as given; a learner may change them between rollouts.
     """
 
     def __init__(
@@ -85,6 +92,7 @@ class DynamicsModelTrainer:
         seed: int | None = None,
         autocast_dtype: torch.dtype | None = None,
         obs_scale: float | None = None,
+        objective: str = "paper",
         compile_mode: str = "none",
     ) -> None:
         if not isinstance(model, nn.Module):
@@ -98,6 +106,11 @@ class DynamicsModelTrainer:
         self.max_grad_norm = _check_grad_norm("max_grad_norm", max_grad_norm)
         self.autocast_dtype = _check_autocast_dtype(autocast_dtype)
         self.obs_scale = obs_scale
+        if objective not in MODEL_OBJECTIVES:
+            raise ValueError(
+                f"unknown objective {objective!r}; expected one of {', '.join(MODEL_OBJECTIVES)}"
+            )
+        self.objective = objective
         self.generator = torch.Generator()
         self.generator.manual_seed(
             seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
@@ -176,6 +189,7 @@ class DynamicsModelTrainer:
         indices = valid.nonzero().squeeze(1)
         count = indices.numel()
         minibatch = max(1, math.ceil(count / self.minibatches))
+        cells = float(obs[0].numel())
         # A model may compute its training errors more cheaply than predict-then-compare,
         # and may prepare its per-sample inputs once per rollout (the frame model does).
         training_inputs = getattr(model, "training_inputs", None)
@@ -194,10 +208,10 @@ class DynamicsModelTrainer:
                     with _autocast(obs.device, self.autocast_dtype):
                         rows = [self._gather(i, t, mb) for i, t in enumerate(prepared)]
                         errors, pred_reward = errors_from(*rows)
-                    loss = self._total(errors, pred_reward, rewards[mb])
+                    loss = self._total(errors, pred_reward, rewards[mb], cells)
                 else:
                     loss = self._minibatch_loss(
-                        obs[mb], actions[mb], next_obs[mb], rewards[mb], obs_scale
+                        obs[mb], actions[mb], next_obs[mb], rewards[mb], obs_scale, cells
                     )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -208,11 +222,18 @@ class DynamicsModelTrainer:
         return float(torch.stack(losses).mean())
 
     def _total(
-        self, errors: torch.Tensor, pred_reward: torch.Tensor, rewards: torch.Tensor
+        self,
+        errors: torch.Tensor,
+        pred_reward: torch.Tensor,
+        rewards: torch.Tensor,
+        cells: float,
     ) -> torch.Tensor:
-        """``c_T · L_T + L_r`` of a minibatch's per-sample errors and predicted rewards."""
+        """``c_T · L_T + L_r`` of a minibatch's per-sample errors and predicted rewards (with
+        the ``"reward_driven"`` objective ``c_T · (L_T/cells + L_r)``)."""
         transition_loss = errors.float().mean()
         reward_loss = (pred_reward.float().reshape(-1) - rewards).pow(2).mean()
+        if self.objective == "reward_driven":
+            return self.loss_coef * (transition_loss / cells + reward_loss)
         return self.loss_coef * transition_loss + reward_loss
 
     def _loss(
@@ -222,6 +243,7 @@ class DynamicsModelTrainer:
         next_obs: torch.Tensor,
         rewards: torch.Tensor,
         obs_scale: float,
+        cells: float,
     ) -> torch.Tensor:
         """The loss of one gathered minibatch, by the model's ``training_errors`` or its
         ``forward`` (what ``compile_mode`` compiles)."""
@@ -232,7 +254,7 @@ class DynamicsModelTrainer:
             else:
                 pred_next, pred_reward = self.model(obs.float(), actions)
                 errors = transition_errors(pred_next, next_obs, obs_scale)
-        return self._total(errors, pred_reward, rewards)
+        return self._total(errors, pred_reward, rewards, cells)
 
     def _gather(self, slot: int, source: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
         """``source[index]`` written into a buffer kept for ``slot`` (same strides as source).

@@ -373,6 +373,7 @@ def compute_pome(
     value_batch_size: int = 1024,
     autocast_dtype: torch.dtype | None = None,
     obs_scale: float | None = None,
+    clip_bonus: bool = True,
 ) -> PomeResult:
     """The POME quantities and advantages of one rollout.
 
@@ -409,6 +410,8 @@ def compute_pome(
             float16); everything it returns is used as float32. ``None``: no autocast.
         obs_scale: what maps observations to ``[0, 1]`` in ``L_T``; ``None``: 255 for uint8
             observations, else 1 (:func:`default_obs_scale`).
+        clip_bonus: clip ``ε_t − ε̄`` to ``±|δ_t|`` (the paper); ``False``: the bonus is
+            ``α · (ε_t − ε̄)`` (an ablation; ``clip_share`` then says where the clip would bind).
 
     Raises:
         ValueError: an argument is out of range, the target is unknown, a model-based target
@@ -459,6 +462,8 @@ def compute_pome(
     alpha = _check_non_negative("alpha", alpha)
     value_batch_size = _check_positive_int("value_batch_size", value_batch_size)
     _check_autocast_dtype(autocast_dtype)
+    if not isinstance(clip_bonus, bool):
+        raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
     rollout.check()
     if obs_scale is None:
         obs_scale = default_obs_scale(rollout.obs)
@@ -474,6 +479,7 @@ def compute_pome(
             value_batch_size=value_batch_size,
             autocast_dtype=autocast_dtype,
             obs_scale=float(obs_scale),
+            clip_bonus=clip_bonus,
         )
     result.advantage_time_s = time.perf_counter() - started
     return result
@@ -491,6 +497,7 @@ def _compute(
     value_batch_size: int,
     autocast_dtype: torch.dtype | None,
     obs_scale: float,
+    clip_bonus: bool,
 ) -> PomeResult:
     k, n = rollout.num_steps, rollout.num_envs
     dev = rollout.obs.device
@@ -563,7 +570,9 @@ def _compute(
 
     if target == "pome":
         median = pome_math.discrepancy_median(discrepancies, valid)
-        bonuses = pome_math.exploration_bonus(discrepancies, median, td_errors, alpha)
+        bonuses = pome_math.exploration_bonus(
+            discrepancies, median, td_errors, alpha, clip=clip_bonus
+        )
         deltas = pome_math.pome_td_error(td_errors, bonuses)
         if bool(valid.any()):
             td_size = float(td_errors[valid].abs().mean())

@@ -17,7 +17,8 @@ function                                paper
 :func:`discrepancy_median`              ``ε̄ = Median(ε_1, …, ε_m)`` (Algorithm 1, line 11)
 :func:`reward_discrepancy`              ``|r̂(s_t,a_t) − r_t|``, the reward part of ``ε_t``
 :func:`value_discrepancy`               ``γ |V(T̂(s_t,a_t)) − V(s_{t+1})|``, its value part
-:func:`exploration_bonus`               ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (eq. deltapome-clip)
+:func:`exploration_bonus`               ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)`` (eq. deltapome-clip);
+                                        ``α · (ε_t − ε̄)`` without the clip (an ablation)
 :func:`pome_td_error`                   ``δ^POME_t = δ_t + bonus_t`` (eq. deltapome-clip)
 :func:`clip_binds`                      ``|ε_t − ε̄| > |δ_t|``: where the clip sets the bonus
 :func:`generalized_advantages`          ``Â_t = Σ_j (γλ)^j δ_{t+j}`` within an episode
@@ -197,10 +198,18 @@ def exploration_bonus(
     median: torch.Tensor | float,
     td_errors: torch.Tensor,
     alpha: float,
+    *,
+    clip: bool = True,
 ) -> torch.Tensor:
-    """The centred, clipped exploration value ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``."""
-    bound = td_errors.abs()
+    """The centred, clipped exploration value ``α · clip(ε_t − ε̄, −|δ_t|, |δ_t|)``.
+
+    ``clip=False`` drops the clip, ``α · (ε_t − ε̄)``: not the paper's (its clip keeps the
+    bonus within ``α|δ_t|``), an ablation of what the clip does.
+    """
     centred = discrepancies - median
+    if not clip:
+        return alpha * centred
+    bound = td_errors.abs()
     return alpha * torch.maximum(torch.minimum(centred, bound), -bound)
 
 
@@ -209,7 +218,8 @@ def clip_binds(
 ) -> torch.Tensor:
     """Where the clip of :func:`exploration_bonus` binds: ``|ε_t − ε̄| > |δ_t|`` (bool).
 
-    There the bonus is ``±α|δ_t|``, the most the clip allows, whatever ε's size.
+    There the bonus is ``±α|δ_t|``, the most the clip allows, whatever ε's size (without the
+    clip, where it would bind).
     """
     return (discrepancies - median).abs() > td_errors.abs()
 

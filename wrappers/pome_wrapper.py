@@ -19,6 +19,7 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from torch import nn
 
+from wrappers.choices import MODEL_OBJECTIVES
 from wrappers.dynamics_models import build_dynamics_model, observation_scale
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.pome_core import (
@@ -191,6 +192,12 @@ class PomeVectorWrapper(VectorWrapper):
             (e.g. ``torch.bfloat16``); losses and all outputs stay float32. ``None``: fp32.
         model_compile_mode: ``"none"`` or a ``torch.compile`` mode for the model's minibatch
             loss in training (:class:`~wrappers.model_trainer.DynamicsModelTrainer`).
+        clip_bonus: clip ``ε_t − ε̄`` to ``±|δ_t|`` (the paper); ``False``: ``α · (ε_t − ε̄)``,
+            an ablation of the clip. An attribute a learner may change between rollouts.
+        model_objective: one of :data:`~wrappers.choices.MODEL_OBJECTIVES`: ``"paper"``, or
+            ``"reward_driven"``, the model of before the fidelity fix (``c_T·(L_T/cells +
+            L_r)``, and the default model's reward head passing its gradient to the hidden
+            layer), an ablation, not the paper's.
 
     Raises:
         ValueError: an argument is out of range, the target is unknown, the autoreset mode is
@@ -222,6 +229,8 @@ class PomeVectorWrapper(VectorWrapper):
         autoreset_mode: AutoresetMode | None = None,
         autocast_dtype: torch.dtype | None = None,
         model_compile_mode: str = "none",
+        clip_bonus: bool = True,
+        model_objective: str = "paper",
     ) -> None:
         super().__init__(env)
         if not callable(value_fn):
@@ -230,6 +239,15 @@ class PomeVectorWrapper(VectorWrapper):
             raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
         if not isinstance(info_key, str) or not info_key:
             raise ValueError("info_key must be a non-empty string")
+        if not isinstance(clip_bonus, bool):
+            raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
+        if model_objective not in MODEL_OBJECTIVES:
+            raise ValueError(
+                f"unknown model_objective {model_objective!r}; expected one of "
+                f"{', '.join(MODEL_OBJECTIVES)}"
+            )
+        self.clip_bonus = clip_bonus
+        self.model_objective = model_objective
         self.value_fn = value_fn
         self.num_steps = _check_positive_int("num_steps", num_steps)
         self.gamma = _check_unit_interval("gamma", gamma)
@@ -272,6 +290,7 @@ class PomeVectorWrapper(VectorWrapper):
                         env.single_observation_space,
                         env.single_action_space,
                         frame_prediction=frame_prediction,
+                        detach_reward=model_objective == "paper",
                     )
             elif not isinstance(dynamics_model, nn.Module):
                 raise TypeError(
@@ -289,6 +308,7 @@ class PomeVectorWrapper(VectorWrapper):
                 seed=seed,
                 autocast_dtype=self._autocast_dtype,
                 obs_scale=self._obs_scale,
+                objective=model_objective,
                 compile_mode=model_compile_mode,
             )
             self._generator = self.trainer.generator
@@ -565,6 +585,7 @@ class PomeVectorWrapper(VectorWrapper):
             value_batch_size=self.value_batch_size,
             autocast_dtype=self.autocast_dtype,
             obs_scale=self._obs_scale,
+            clip_bonus=self.clip_bonus,
         )
         train_started = time.perf_counter()
         result.model_train_loss = self._train_model(rollout)

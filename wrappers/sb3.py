@@ -59,6 +59,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from wrappers.choices import MODEL_OBJECTIVES
 from wrappers.dynamics_models import build_dynamics_model, observation_scale
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.pome_core import TARGETS, PomeResult, Rollout, compute_pome
@@ -170,6 +171,10 @@ class PomeCallback(BaseCallback):
         model_epochs: passes over each rollout when training the model; 0 freezes it.
         model_minibatches: minibatches per pass.
         model_loss_coef: ``c_T`` in ``c_T·L_T + L_r``.
+        clip_bonus: clip ``ε_t − ε̄`` to ``±|δ_t|`` (the paper); ``False`` is an ablation.
+        model_objective: one of :data:`~wrappers.choices.MODEL_OBJECTIVES`: ``"paper"``, or
+            ``"reward_driven"`` (the model of before the fidelity fix; the default model's
+            reward head then passes its gradient to the hidden layer).
         seed: seeds the default model's initial weights and the model's minibatch shuffling;
             ``None`` takes the algorithm's ``seed``.
         verbose: SB3's verbosity; 1 prints one line when training starts.
@@ -203,6 +208,8 @@ class PomeCallback(BaseCallback):
         model_epochs: int = 4,
         model_minibatches: int = 4,
         model_loss_coef: float = 2.0,
+        clip_bonus: bool = True,
+        model_objective: str = "paper",
         seed: int | None = None,
         verbose: int = 0,
     ) -> None:
@@ -238,6 +245,15 @@ class PomeCallback(BaseCallback):
         model_loss_coef = float(model_loss_coef)
         if not math.isfinite(model_loss_coef) or model_loss_coef < 0:
             raise ValueError(f"model_loss_coef must be >= 0, got {model_loss_coef}")
+        if not isinstance(clip_bonus, bool):
+            raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
+        if model_objective not in MODEL_OBJECTIVES:
+            raise ValueError(
+                f"unknown model_objective {model_objective!r}; expected one of "
+                f"{', '.join(MODEL_OBJECTIVES)}"
+            )
+        self.clip_bonus = clip_bonus
+        self.model_objective = model_objective
         self.alpha = alpha
         self.target = target
         self.alpha_schedule = alpha_schedule
@@ -384,6 +400,7 @@ class PomeCallback(BaseCallback):
             alpha=alpha,
             target=self.target,
             obs_scale=observation_scale(algo.observation_space),
+            clip_bonus=self.clip_bonus,
         )
         advantages = result.advantages.detach().to("cpu", torch.float32).numpy()
         buffer.advantages = advantages.reshape(buffer.advantages.shape).copy()
@@ -460,7 +477,10 @@ class PomeCallback(BaseCallback):
                 with torch.random.fork_rng(devices=[]):
                     if seed is not None:
                         torch.manual_seed(seed)
-                    model = build_dynamics_model(obs_space, action_space)
+                    model = build_dynamics_model(
+                        obs_space, action_space,
+                        detach_reward=self.model_objective == "paper",
+                    )
             except ValueError as exc:
                 raise ValueError(f"PomeCallback: {exc}") from None
         self.dynamics_model = model.to(self.model.device)
@@ -473,6 +493,7 @@ class PomeCallback(BaseCallback):
             loss_coef=self.model_loss_coef,
             seed=seed,
             obs_scale=observation_scale(obs_space),
+            objective=self.model_objective,
         )
         if self._pending_trainer is not None:
             self.trainer.load_state_dict(self._pending_trainer)

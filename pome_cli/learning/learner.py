@@ -228,6 +228,8 @@ class Trainer:
             model_loss_coef=pome.model_loss_coef,
             model_max_grad_norm=pome.model_max_grad_norm,
             frame_prediction=pome.frame_prediction,
+            clip_bonus=pome.clip_bonus,
+            model_objective=pome.model_objective,
             device=self.device,
             seed=self.seeds.wrapper_seed,
             autocast_dtype=self.autocast_dtype,

@@ -35,7 +35,7 @@ from omegaconf.errors import OmegaConfBaseException
 from pome_cli.runs.errors import UserError
 from pome_cli.runs.layout import CONFIG_FILE, RunLayout
 from pome_cli.runs.suggest import did_you_mean
-from wrappers.choices import FRAME_PREDICTIONS, TARGETS
+from wrappers.choices import FRAME_PREDICTIONS, MODEL_OBJECTIVES, TARGETS
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable  # Python 3.11+; only for type checkers
@@ -165,6 +165,8 @@ class PomeConfig:
     """Exploration coefficient α at the start."""
     alpha_schedule: str = "constant"
     """'constant' (non-decay) or 'linear' (anneal α to 0 over training, the decay variant)."""
+    clip_bonus: bool = True
+    """Clip ε − ε̄ to ±|δ| (the paper); false: the bonus is α·(ε − ε̄), an ablation."""
     model_lr: float | None = None
     """Dynamics-model learning rate; null follows ppo.learning_rate and its annealing."""
     model_epochs: int = 4
@@ -178,6 +180,10 @@ class PomeConfig:
     ppo.max_grad_norm (0.5 measured best for the frame model: docs/results/model_clip/)."""
     frame_prediction: str = "newest"
     """Frame model: 'newest' (predict the new frame, copy the known ones) or 'all'."""
+    model_objective: str = "paper"
+    """'paper' (c_T·L_T summed over the state, L_r on detached features) or 'reward_driven'
+    (the model of before the fidelity fix: c_T·(L_T per-cell mean + L_r), L_r reaching the
+    hidden layer; an ablation, off in every paper preset)."""
 
 
 @dataclass
@@ -309,8 +315,9 @@ def _validate(cfg: Config) -> None:
 
 
 def choices() -> dict[str, tuple[str, ...]]:
-    """The allowed values of every key that names one of a few choices (``pome.target`` and
-    ``pome.frame_prediction`` are the wrapper's own, from the torch-free ``wrappers.choices``).
+    """The allowed values of every key that names one of a few choices (``pome.target``,
+    ``pome.frame_prediction`` and ``pome.model_objective`` are the wrapper's own, from the
+    torch-free ``wrappers.choices``).
     """
     return {
         "device": DEVICES,
@@ -321,6 +328,7 @@ def choices() -> dict[str, tuple[str, ...]]:
         "pome.target": TARGETS,
         "pome.alpha_schedule": SCHEDULES,
         "pome.frame_prediction": FRAME_PREDICTIONS,
+        "pome.model_objective": MODEL_OBJECTIVES,
     }
 
 
