@@ -210,3 +210,34 @@ def test_the_config_reaches_the_learners_wrapper() -> None:
 def test_a_misspelt_objective_is_one_line() -> None:
     with pytest.raises(UserError, match="did you mean 'reward_driven'"):
         config_mod.resolve("minatar-pome", ["pome.model_objective=reward_drivn"])
+
+
+# ------------------------------------------------------------------- the SB3 callback
+def test_the_sb3_callback_takes_both_options() -> None:
+    sb3 = pytest.importorskip("stable_baselines3")
+    from wrappers.sb3 import PomeCallback
+
+    with pytest.raises(TypeError, match="clip_bonus must be a bool"):
+        PomeCallback(clip_bonus="no")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown model_objective"):
+        PomeCallback(model_objective="reward")
+    callback = PomeCallback(model_objective="reward_driven", seed=0)
+    model = sb3.PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, n_epochs=1, seed=1)
+    model.learn(64, callback=callback)
+    assert callback.trainer.objective == "reward_driven"
+    assert callback.dynamics_model.detach_reward is False
+
+    class FarOff(torch.nn.Module):
+        """Predicts states far from the true ones, so that ε is large and the clip would bind."""
+
+        def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, ...]:
+            return 5.0 * obs + 1.0, 20.0 * obs.sum(dim=1)
+
+    callback = PomeCallback(alpha=0.5, clip_bonus=False, dynamics_model=FarOff(), seed=0)
+    model = sb3.PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, n_epochs=1, seed=1)
+    model.learn(64, callback=callback)
+    result = callback.last_result
+    valid = result.valid
+    expected = 0.5 * (result.discrepancies - result.discrepancy_median)
+    torch.testing.assert_close(result.bonuses[valid], expected[valid])
+    assert result.clip_share > 0  # the clip would have bound somewhere, and did not
