@@ -1,5 +1,5 @@
-"""The dynamics model's minibatch loss under ``torch.compile`` trains the model as eager does,
-to float32 rounding."""
+"""The dynamics model's minibatch loss and gradient clip under ``torch.compile``, with Adam
+fused, train the model as eager does, to float32 rounding."""
 
 from __future__ import annotations
 
@@ -34,6 +34,8 @@ def test_compiled_model_training_is_eager_training() -> None:
     kwargs = {"lr": 1e-3, "epochs": 2, "minibatches": 4, "max_grad_norm": 0.5, "seed": 1}
     eager = DynamicsModelTrainer(model, **kwargs)
     compiled = DynamicsModelTrainer(copy.deepcopy(model), compile_mode="default", **kwargs)
+    assert compiled.optimizer.defaults["fused"] is True
+    assert not eager.optimizer.defaults["fused"]
     for _ in range(2):
         a, b = eager.fit(rollout()), compiled.fit(rollout())
         assert b == pytest.approx(a, rel=1e-5)

@@ -69,8 +69,9 @@ class DynamicsModelTrainer:
             business (the default models' ``detach_reward``).
         compile_mode: ``"none"`` (eager) or a ``torch.compile`` mode (``"default"``): the
             minibatch loss (the model's forward, ``L_T``, ``L_r`` and their sum, and its
-            backward) through ``torch.compile``; the optimizer step and the clip stay eager.
-            Models with per-rollout ``training_inputs`` (the frame model) stay eager.
+            backward) through ``torch.compile``, the gradient clip too, and Adam fused
+            (``fused=True``: one kernel for all parameters, as the learner's own Adam). Models
+            with per-rollout ``training_inputs`` (the frame model) keep an eager loss.
 
     Attributes:
         model: the module trained.
@@ -115,22 +116,29 @@ class DynamicsModelTrainer:
         self.generator.manual_seed(
             seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)
         )
+        if not isinstance(compile_mode, str):
+            raise TypeError(f"compile_mode must be a str, got {type(compile_mode).__name__}")
         self.optimizer: torch.optim.Optimizer | None = None
-        if any(p.requires_grad for p in model.parameters()):
-            self.optimizer = torch.optim.Adam(model.parameters(), lr=lr, eps=1e-5)
+        self._params = [p for p in model.parameters() if p.requires_grad]
+        if self._params:
+            # Compiled: Adam fused, one kernel per step instead of a loop of small ones (a
+            # 2-layer MLP's step was 0.60 ms foreach, 0.16 ms fused, on the 2-core CPU).
+            self.optimizer = torch.optim.Adam(
+                model.parameters(), lr=lr, eps=1e-5, fused=True if compile_mode != "none" else None
+            )
         self._lr = float(lr)
         self._workspace: dict[str, torch.Tensor] = {}
         """The model's per-rollout inputs (see ``training_inputs``), kept between fits."""
         self._buffers: dict[int, torch.Tensor] = {}
         """One minibatch of each of those inputs, gathered, kept between minibatches."""
-        if not isinstance(compile_mode, str):
-            raise TypeError(f"compile_mode must be a str, got {type(compile_mode).__name__}")
         self.compile_mode = compile_mode
         self._minibatch_loss = self._loss
+        self._clip = self._clip_gradients
         if compile_mode != "none":
             # dynamic=None: a rollout whose valid count changes the last minibatch's size
             # recompiles once with a dynamic batch dimension, not once per size.
             self._minibatch_loss = torch.compile(self._loss, mode=compile_mode, dynamic=None)
+            self._clip = torch.compile(self._clip_gradients, mode=compile_mode)
 
     @property
     def lr(self) -> float:
@@ -216,10 +224,17 @@ class DynamicsModelTrainer:
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.max_grad_norm is not None:
-                    nn.utils.clip_grad_norm_(model.parameters(), self.max_grad_norm)
+                    self._clip(self.max_grad_norm)
                 optimizer.step()
                 losses.append(loss.detach())
         return float(torch.stack(losses).mean())
+
+    def _clip_gradients(self, max_norm: float) -> None:
+        """Scales the model's gradients to a total norm of at most ``max_norm`` (compiled: as
+        one foreach graph; eager: torch's default, the numbers of every eager preset)."""
+        nn.utils.clip_grad_norm_(
+            self._params, max_norm, foreach=True if self.compile_mode != "none" else None
+        )
 
     def _total(
         self,
