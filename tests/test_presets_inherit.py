@@ -15,6 +15,7 @@ import yaml
 import wrappers
 import wrappers.choices
 from pome_cli.runs import config as C
+from pome_cli.runs import config_sources, config_validation
 from pome_cli.runs.errors import UserError
 from tests.helpers import pome_in_process
 
@@ -152,7 +153,7 @@ def test_errors_in_a_preset_chain_are_one_line(
     files, expected = PRESET_ERRORS[case]
     for name, text in files.items():
         (tmp_path / f"{name}.yaml").write_text(text)
-    monkeypatch.setattr(C, "_preset_dir", lambda: tmp_path)
+    monkeypatch.setattr(config_sources, "_preset_dir", lambda: tmp_path)
     code, out, err = pome_in_process("presets", "show", "a")
     assert code == 2, (out, err)
     assert err.count("\n") == 1 and err.startswith("error: ") and "Traceback" not in err, err
@@ -163,7 +164,7 @@ def test_errors_in_a_preset_chain_are_one_line(
 def test_target_choices_come_from_the_wrapper(monkeypatch: pytest.MonkeyPatch) -> None:
     assert C.choices()["pome.target"] is wrappers.choices.TARGETS is wrappers.TARGETS
     assert C.choices()["pome.frame_prediction"] is wrappers.choices.FRAME_PREDICTIONS
-    monkeypatch.setattr(C, "TARGETS", (*wrappers.TARGETS, "pome_plus"))
+    monkeypatch.setattr(config_validation, "TARGETS", (*wrappers.TARGETS, "pome_plus"))
     assert C.resolve("cartpole-pome", ["pome.target=pome_plus"]).pome.target == "pome_plus"
     with pytest.raises(UserError, match=r"got 'pome_pluss' \(did you mean 'pome_plus'"):
         C.resolve("cartpole-pome", ["pome.target=pome_pluss"])

@@ -1,0 +1,90 @@
+"""Resolution: a source with the CLI's options and ``KEY=VALUE`` overrides over the schema.
+
+Resolution order (later wins): the schema's defaults, a preset or config file over its
+``base:`` chain (:mod:`pome_cli.runs.config_sources`), the CLI's options (``--env``,
+``--seed``, ...), then ``KEY=VALUE`` dotlist overrides; the merge is a validated
+:class:`~pome_cli.runs.config_schema.Config`, and a value of the wrong type is one line naming
+its key. Also a config read back from its plain containers (:func:`from_dict`), and a source's
+resolution as canonical JSON (:func:`resolved_content`, what a sweep plan pins).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from pome_cli.runs.config_fields import check_keys
+from pome_cli.runs.config_output import to_dict
+from pome_cli.runs.config_schema import Config
+from pome_cli.runs.config_sources import DEFAULT_PRESET, _one_line, load_source
+from pome_cli.runs.errors import UserError
+
+
+def parse_overrides(overrides: list[str]) -> DictConfig:
+    """``["ppo.num_steps=64", ...]`` → a DictConfig, with clear errors for bad items."""
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise UserError(f"override '{item}' is not of the form KEY=VALUE")
+    try:
+        cfg = OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as exc:
+        raise UserError(f"cannot parse overrides: {_one_line(exc)}") from None
+    check_keys(OmegaConf.to_container(cfg), "overrides")  # type: ignore[arg-type]
+    return cfg
+
+
+def _type_error(exc: OmegaConfBaseException) -> UserError:
+    """OmegaConf's complaint about a merged value as one line naming the key."""
+    key = getattr(exc, "full_key", None) or "?"
+    value = getattr(exc, "value", None)
+    return UserError(f"config value {key}={value!r} has the wrong type: {_one_line(exc)}")
+
+
+def resolve(
+    preset: str | DictConfig | None = DEFAULT_PRESET,
+    overrides: list[str] | None = None,
+    options: dict[str, Any] | None = None,
+) -> Config:
+    """Schema ← preset or config file ← CLI options ← overrides, validated, as a Config."""
+    layers = [OmegaConf.structured(Config)]
+    if isinstance(preset, str):
+        layers.append(load_source(preset))
+    elif preset is not None:
+        check_keys(OmegaConf.to_container(preset), "config")  # type: ignore[arg-type]
+        layers.append(preset)
+    if options:
+        layers.append(OmegaConf.create({k: v for k, v in _nest(options).items()}))
+    if overrides:
+        layers.append(parse_overrides(overrides))
+    try:
+        merged = OmegaConf.merge(*layers)
+        return OmegaConf.to_object(merged)  # type: ignore[return-value]
+    except UserError:
+        raise
+    except OmegaConfBaseException as exc:
+        raise _type_error(exc) from None
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    """Dotted keys nested: ``{"env.id": x}`` → ``{"env": {"id": x}}``."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def from_dict(data: dict[str, Any]) -> Config:
+    """A :class:`Config` from :func:`to_dict`'s output (checkpoints, ``config.yaml``)."""
+    return resolve(OmegaConf.create(data))
+
+
+def resolved_content(name: str) -> str:
+    """A source resolved over the schema alone, as canonical JSON (what a sweep plan pins)."""
+    return json.dumps(to_dict(resolve(name)), sort_keys=True, ensure_ascii=False)
