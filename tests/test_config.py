@@ -97,6 +97,11 @@ def test_presets_ship_in_the_wheel(tmp_path: Path):
     for preset in C.preset_names() + C.base_names():
         assert f"pome_cli/presets/{preset}.yaml" in names
     assert "pome_cli/paper_data/table1_ppo_vs_pome_decay.csv" in names
+    packages = [*ROOT.glob("pome_cli/**/__init__.py"), *ROOT.glob("wrappers/**/__init__.py")]
+    for init in sorted(packages):
+        assert init.relative_to(ROOT).as_posix() in names  # every package ships
+    for data in sorted(ROOT.glob("pome_cli/reference_scores/*.csv")):
+        assert data.relative_to(ROOT).as_posix() in names
     unpacked = tmp_path / "site"
     zipfile.ZipFile(wheel).extractall(unpacked)
     code = ("import pome_cli.runs.config as C, pome_cli.envs.factory as E; "

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pome_cli.experiments.report import intervals as report_intervals
 from pome_cli.experiments.report import paper_table, write_report
 from pome_cli.experiments.sweep.lock import sweep_lock
 from pome_cli.runs import config as config_mod
@@ -20,6 +21,13 @@ from pome_cli.runs.run_logger import METRIC_COLUMNS
 from tests.helpers import pome_in_process, run_pome
 
 PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True)
+def few_bootstrap_reps(monkeypatch) -> None:
+    """Few bootstrap replications: the interval estimates are tested in
+    tests/test_report_intervals.py; here they only need to be computed."""
+    monkeypatch.setattr(report_intervals, "BOOTSTRAP_REPS", 100)
 
 
 

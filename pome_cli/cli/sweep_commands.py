@@ -86,10 +86,12 @@ def report(
     ),
     out: Path | None = typer.Option(
         None, "--out",
-        help="Where report.md, report.csv and plots/ go (default: DIR; needed for several).",
+        help="Where report.md, report.csv, aggregates.csv and plots/ go (default: DIR; needed "
+             "for several).",
     ),
 ) -> None:
-    """Final scores over seeds, next to the paper's tables; win counts; plots."""
+    """Final scores over seeds with bootstrap intervals (rliable), next to the paper's tables;
+    win counts; IQM and P(improvement) across tasks; plots."""
     from pome_cli.experiments.report import write_report
 
     result = write_report(sweep_dirs, paper=paper, out=out)

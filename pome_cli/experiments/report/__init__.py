@@ -1,0 +1,165 @@
+"""``pome report``: a sweep's final scores over seeds, with interval estimates, next to the
+paper's tables.
+
+* :mod:`.reading`: the runs, found in sweep directories or committed result folders; a seed's
+  final score is the mean raw score of its last :data:`LAST_GAMES` finished games.
+* :mod:`.statistics`: per (env, preset) the mean over the finished seeds and its standard
+  error, win counts and the relative improvement over the env's baseline (its preset with
+  ``pome.target = model_free``), the rolling learning curves.
+* :mod:`.intervals` (with rliable): bootstrap CIs of each mean; IQM and mean of normalised
+  scores across tasks; P(X > Y) over the baseline; a performance profile and an IQM curve.
+* :mod:`.normalization`: how a task's scores are normalised; :mod:`.reference`: the paper's
+  Tables 1 and 2 (``pome_cli/paper_data``).
+* :mod:`.tables`, :mod:`.document`, :mod:`.plots`: ``report.md``, ``report.csv``,
+  ``aggregates.csv`` and ``plots/``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pome_cli.experiments.report.document import render_markdown, summary_text
+from pome_cli.experiments.report.intervals import (
+    BOOTSTRAP_REPS,
+    BOOTSTRAP_SEED,
+    RLIABLE_HINT,
+    Intervals,
+    compute_intervals,
+    load_rliable,
+)
+from pome_cli.experiments.report.plots import write_plots
+from pome_cli.experiments.report.reading import (
+    BONUS_SIZE_COLUMNS,
+    LAST_GAMES,
+    RunData,
+    SweepDirs,
+    as_dirs,
+    combined_runs,
+    find_runs,
+    read_bonus_size,
+    read_episodes,
+    refuse_gameless,
+)
+from pome_cli.experiments.report.reference import (
+    COLUMN_LABELS,
+    PAPER_CHOICES,
+    PAPER_TABLES,
+    PRESET_COLUMNS,
+    check_paper_choice,
+    paper_columns,
+    paper_table,
+    paper_win_counts,
+)
+from pome_cli.experiments.report.statistics import (
+    Cell,
+    build_cells,
+    env_order,
+    mean_se,
+    relative_improvement,
+    win_counts,
+)
+from pome_cli.experiments.report.tables import aggregates_csv_text, csv_text, markdown_table
+from pome_cli.runs.errors import UserError
+
+__all__ = [
+    "BONUS_SIZE_COLUMNS",
+    "BOOTSTRAP_REPS",
+    "BOOTSTRAP_SEED",
+    "COLUMN_LABELS",
+    "LAST_GAMES",
+    "PAPER_CHOICES",
+    "PAPER_TABLES",
+    "PRESET_COLUMNS",
+    "Cell",
+    "Intervals",
+    "Report",
+    "RunData",
+    "SweepDirs",
+    "build_cells",
+    "build_report",
+    "combined_runs",
+    "csv_text",
+    "find_runs",
+    "markdown_table",
+    "mean_se",
+    "paper_columns",
+    "paper_table",
+    "paper_win_counts",
+    "read_bonus_size",
+    "read_episodes",
+    "relative_improvement",
+    "win_counts",
+    "write_report",
+]
+
+
+@dataclass
+class Report:
+    """Everything ``pome report`` writes, and the text it prints."""
+
+    cells: list[Cell]
+    runs: list[RunData]
+    wins: list[str]
+    paper_wins: list[str]
+    columns: dict[str, str]
+    intervals: Intervals | None = None
+    """The interval estimates; ``None`` without rliable."""
+    files: list[Path] = field(default_factory=list)
+    text: str = ""
+
+
+def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None = None,
+                 seed: int | None = None) -> Report:
+    """Reads one or more sweep directories and computes the report (writes nothing).
+
+    ``reps`` and ``seed`` of the bootstraps default to :data:`BOOTSTRAP_REPS` and
+    :data:`BOOTSTRAP_SEED`. Without rliable, one warning on stderr and no intervals.
+    """
+    check_paper_choice(paper)
+    dirs = as_dirs(sweep_dirs)
+    runs, order = combined_runs(dirs)
+    refuse_gameless(runs, dirs)
+    envs = env_order({r.env for r in runs})
+    columns = paper_columns(paper, order)
+    if paper == "auto" and not any(e in paper_table("table1") for e in envs):
+        columns = {}
+    cells = build_cells(runs, order, columns)
+    rly = load_rliable()
+    if rly is None:
+        print("warning: rliable is not installed, so the report has no interval estimates: "
+              f"{RLIABLE_HINT}", file=sys.stderr)
+        intervals = None
+    else:
+        intervals = compute_intervals(rly, cells, order, reps=reps, seed=seed)
+    return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns,
+                  intervals)
+
+
+def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None = None,
+                 reps: int | None = None, seed: int | None = None) -> Report:
+    """``pome report``: writes report.md, report.csv, aggregates.csv (with rliable) and the
+    plots; returns the report.
+
+    ``out`` defaults to the directory when there is one; several need it. Nothing is written
+    when the input is refused (:class:`UserError`), and each file is written atomically.
+    """
+    from pome_cli.runs.checkpoint import atomic_write_text
+
+    dirs = as_dirs(sweep_dirs)
+    if out is None and len(dirs) > 1:
+        raise UserError("a report of several directories needs --out (where report.md goes)")
+    report = build_report(dirs, paper, reps=reps, seed=seed)
+    out = Path(out) if out is not None else dirs[0]
+    out.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(report.cells, out, report.intervals)
+    atomic_write_text(out / "report.md", render_markdown(report, dirs, plots, out))
+    atomic_write_text(out / "report.csv", csv_text(report.cells, report.intervals))
+    report.files = [out / "report.md", out / "report.csv"]
+    if report.intervals is not None:
+        atomic_write_text(out / "aggregates.csv", aggregates_csv_text(report.intervals))
+        report.files.append(out / "aggregates.csv")
+    report.files += plots
+    report.text = summary_text(report)
+    return report
