@@ -29,6 +29,7 @@ import copy
 import json
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -148,6 +149,52 @@ def matmul_peak(size: int, dtype: torch.dtype, repeats: int = 3) -> float:
     return size**3 / _median_time(lambda: a @ b, repeats) / 1e9
 
 
+def record_iteration(preset: str, env: str, threads: int, overrides: list[str]) -> dict[str, Any]:
+    """A trainer after one iteration, with that iteration's rollout and PPO-update arguments.
+
+    ``{"trainer", "rollout", "update"}``: a ``preset`` trainer on ``env`` (CPU, ``threads``
+    torch threads, ``overrides``) after one trained iteration; a copy of the rollout its
+    wrapper handed to the dynamics model's trainer, and ``(args, kwargs)`` of its PPO
+    update. Also used by ``bench/probes/model_phases.py``.
+    """
+    from pome_cli.learning.learner import Trainer
+    from pome_cli.runs import config as config_mod
+    from pome_cli.runs.run_logger import RunLogger
+
+    cfg = config_mod.resolve(
+        preset, overrides, {"env.id": env, "device": "cpu", "torch_threads": threads}
+    )
+    torch.manual_seed(cfg.seed)
+    trainer = Trainer(cfg)
+    wrapper = trainer.envs
+    captured: dict[str, Any] = {}
+    train_model = wrapper._train_model
+    update = trainer._update
+
+    def capture_rollout(rollout: Any) -> float:
+        captured["rollout"] = rollout
+        return train_model(rollout)
+
+    def capture_update(*args: Any, **kwargs: Any) -> Any:
+        captured["update"] = (copy.deepcopy(args), dict(kwargs))
+        return update(*args, **kwargs)
+
+    wrapper._train_model = capture_rollout
+    trainer._update = capture_update
+    with tempfile.TemporaryDirectory() as tmp:
+        logger = RunLogger(Path(tmp), config={}, run_name="phases", tensorboard=False)
+        trainer.train(Path(tmp), logger, max_iterations=1)
+        logger.close()
+    del wrapper._train_model, trainer._update
+    rollout = captured["rollout"]
+    # The wrapper's buffers are reused by later steps: keep a copy of this rollout.
+    captured["rollout"] = type(rollout)(
+        **{k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in vars(rollout).items()}
+    )
+    captured["trainer"] = trainer
+    return captured
+
+
 def phase_runners(trainer: Any, rollout: Any, update: tuple[Any, dict[str, Any]]
                   ) -> dict[str, Callable[[], Any]]:
     """One run of each phase of ``trainer``'s iteration on a recorded rollout."""
@@ -249,8 +296,6 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from model_phases import record_iteration  # bench/model_phases.py, beside this script
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="atari-nondecay")
     parser.add_argument("--env", default="Breakout")

@@ -1,4 +1,4 @@
-"""``bench/model_clip.py``: its gradient-norm record is the trainer's, and it runs end to end.
+"""``bench/probes/model_clip.py``: its gradient-norm record is the trainer's; it runs end to end.
 
 The fast tests train the default frame and grid models on a few synthetic transitions in
 process; the slow one runs the script on a tiny, untrained Breakout policy.
@@ -21,9 +21,9 @@ from pome_cli.runs import config as config_mod
 from pome_cli.runs.checkpoint import save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "bench"))
+sys.path.insert(0, str(ROOT / "bench" / "probes"))
 
-import model_clip  # noqa: E402  (bench/ is not a package)
+import model_clip  # noqa: E402  (bench/probes/ is not a package)
 from policy_rollouts import Transitions  # noqa: E402
 
 SETTINGS = {"lr": 2.5e-4, "epochs": 4, "minibatches": 4, "loss_coef": 2.0}
@@ -124,7 +124,7 @@ def breakout_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_model_clip_smoke(breakout_checkpoint: Path, tmp_path: Path) -> None:
     out = tmp_path / "clip.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "model_clip.py"), str(breakout_checkpoint),
+        [sys.executable, str(ROOT / "bench" / "probes" / "model_clip.py"), str(breakout_checkpoint),
          "--train-transitions", "128", "--test-transitions", "32", "--rollout", "64",
          "--clips", "0.5", "none", "--model-seeds", "0", "1", "--threads", "1",
          "--checkpoint-label", "untrained", "--json", str(out)],

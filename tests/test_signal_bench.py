@@ -1,4 +1,4 @@
-"""``bench/value_precision.py`` and ``bench/model_signal.py`` run end to end on a tiny policy."""
+"""``bench/probes/value_precision.py`` and ``model_signal.py`` run end to end on a tiny policy."""
 
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def breakout_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def run_script(name: str, *args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, str(ROOT / "bench" / name), *args],
+    return subprocess.run([sys.executable, str(ROOT / "bench" / "probes" / name), *args],
                           capture_output=True, text=True, timeout=300)
 
 

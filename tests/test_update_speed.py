@@ -1,6 +1,6 @@
 """The learner's speed-ups keep the math: channels-last rollout buffers, minibatches gathered
 into kept buffers, fused Adam (also across a checkpoint of the per-parameter loop), and the
-update as a whole against the update as it was (``bench/update_speed.py --smoke``)."""
+update as a whole against the update as it was (``bench/probes/update_speed.py --smoke``)."""
 
 from __future__ import annotations
 
@@ -126,11 +126,12 @@ def test_fused_adam_continues_a_per_parameter_checkpoint() -> None:
 
 
 def test_the_update_equals_the_update_as_it_was(tmp_path: Path) -> None:
-    """``bench/update_speed.py --smoke``: every variant (fused Adam, channels-last buffer,
+    """``bench/probes/update_speed.py --smoke``: every variant (fused Adam, channels-last buffer,
     kept minibatch buffers) ends at the same parameters as the old update, up to rounding."""
     out = tmp_path / "update.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "update_speed.py"), "--smoke", "--json", str(out)],
+        [sys.executable, str(ROOT / "bench" / "probes" / "update_speed.py"), "--smoke",
+         "--json", str(out)],
         capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(out.read_text())

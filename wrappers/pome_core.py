@@ -51,7 +51,7 @@ MODEL_CHUNK = 256
 critic values): 256 Atari stacks are 29 MB as float32. With chunks of 1,024 the critic's
 intermediate tensors are 4 times larger, and a fresh tensor of that size is page-faulted in
 anew on every allocation: the advantage phase took 1.08–1.14 × as long (1 and 2 threads,
-``bench/model_speed_changes.py``, docs/results/profile/)."""
+``bench/probes/model_speed_changes.py``, docs/results/profile/)."""
 
 
 # ------------------------------------------------------------------------ argument checks

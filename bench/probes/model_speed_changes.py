@@ -1,4 +1,6 @@
-"""Each speed change of the frame model's training and advantage phases, measured alone.
+"""Produced docs/results/profile/changes_threads1.json (README.md: "The changes, one at a time").
+
+Each speed change of the frame model's training and advantage phases, measured alone.
 
 Builds an Atari-sized synthetic rollout (8 envs × 128 steps of uint8 (4, 84, 84) frame stacks
 that continue each other, 5 % invalid steps, Discrete(``--actions``)), the learner's Nature-CNN
@@ -14,7 +16,7 @@ plus, with ``--baseline DIR``, the code before all of them (a copy of the earlie
 ``wrappers`` package renamed ``wrappers_before`` in ``DIR``). Times: medians of wall and
 process-CPU seconds.
 
-    python bench/model_speed_changes.py --threads 1 --repeats 5 --baseline /tmp/base
+    python bench/probes/model_speed_changes.py --threads 1 --repeats 5 --baseline /tmp/base
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import _bench_path  # noqa: F401  (puts bench/ on sys.path, for machine.py)
 import numpy as np
 import torch
 from gymnasium import spaces
-from machine import machine_info  # bench/machine.py, beside this script
+from machine import machine_info  # bench/machine.py
 
 import wrappers
 from wrappers import dynamics_models as dm
@@ -110,7 +113,8 @@ def reward_by_flatten(self: Any, h: torch.Tensor) -> torch.Tensor:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--actions", type=int, default=18)

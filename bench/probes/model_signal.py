@@ -1,4 +1,6 @@
-"""What the frame model's bonus measures: the reward head shared or detached, on held-out data.
+"""Produced docs/results/model_signal/ (README.md, breakout.json).
+
+What the frame model's bonus measures: the reward head shared or detached, on held-out data.
 
 Plays a trained checkpoint's policy, trains two frame models on the same transitions with
 the wrapper's schedule (rollouts of ``--rollout`` transitions, 4 epochs × 4 minibatches of
@@ -16,7 +18,7 @@ copying the last frame; ``L_r`` against predicting 0; and how ε splits:
 ``ε = |(r̂ − r) + γ(1 − d)(V(T̂) − V(s'))|``, with the means of ``|r̂ − r|`` and of
 ``γ(1 − d)|V(T̂) − V(s')|`` and the reward term's share of their sum.
 
-    python bench/model_signal.py CHECKPOINT --json docs/results/model_signal/breakout.json
+    python bench/probes/model_signal.py CHECKPOINT --json docs/results/model_signal/breakout.json
 """
 
 from __future__ import annotations
@@ -28,9 +30,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import _bench_path  # noqa: F401  (puts bench/ on sys.path, for machine.py)
 import numpy as np
 import torch
-from machine import machine_info  # bench/machine.py, beside this script
+from machine import machine_info  # bench/machine.py
 from policy_rollouts import Transitions, collect, load_policy
 from torch import nn
 
@@ -127,7 +130,8 @@ def baselines(data: Transitions) -> dict[str, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--train-transitions", type=int, default=8192)
     parser.add_argument("--test-transitions", type=int, default=2048)

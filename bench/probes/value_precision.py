@@ -1,4 +1,6 @@
-"""What bf16 does to the numbers POME depends on: V, ε and the sign of ε − ε̄.
+"""Produced docs/results/precision/ (README.md, values_breakout.json).
+
+What bf16 does to the numbers POME depends on: V, ε and the sign of ε − ε̄.
 
 Plays a trained checkpoint's policy through :class:`wrappers.PomeVectorWrapper` (its frame
 model trained on ``--warmup`` rollouts first, in float32), then recomputes each measured
@@ -16,7 +18,7 @@ For each: mean and max ``|V − V_fp32|`` over ``s_t``, mean ``|V_fp32|``, mean
 ``|ε − ε_fp32|``, and the share of valid samples whose sign of ``ε − ε̄`` differs from the
 float32 one; plus the time of one value pass over a rollout's states.
 
-    python bench/value_precision.py CHECKPOINT --json docs/results/precision/values.json
+    python bench/probes/value_precision.py CHECKPOINT --json docs/results/precision/values.json
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import _bench_path  # noqa: F401  (puts bench/ on sys.path, for machine.py)
 import numpy as np
 import torch
-from machine import machine_info  # bench/machine.py, beside this script
+from machine import machine_info  # bench/machine.py
 from policy_rollouts import load_policy
 
 from pome_cli.envs.factory import make_envs
@@ -74,7 +77,8 @@ def value_fns(agent: ActorCritic) -> dict[str, ValueFn]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--warmup", type=int, default=4, help="model-training rollouts first")
     parser.add_argument("--rollouts", type=int, default=4, help="measured rollouts")

@@ -1,4 +1,6 @@
-"""Does overlapping the rollout's policy forward with the emulator pay on this machine?
+"""Produced README.md's "Overlapping the policy forward with the emulator" (no result file).
+
+Does overlapping the rollout's policy forward with the emulator pay on this machine?
 
 ale-py's ``AtariVectorEnv`` steps its games in C++ threads, and ``send``/``recv`` split a step
 in two, so the policy can run while the emulator does. A single vector env gives the policy
@@ -16,8 +18,8 @@ Run it twice, with and without ``OMP_WAIT_POLICY=PASSIVE`` in the environment, t
 of ``sequential`` beyond ``env only + policy only`` is torch's OpenMP threads spinning on the
 cores the emulator needs:
 
-    python bench/env_overlap.py --repeats 5
-    OMP_WAIT_POLICY=PASSIVE python bench/env_overlap.py --repeats 5
+    python bench/probes/env_overlap.py --repeats 5
+    OMP_WAIT_POLICY=PASSIVE python bench/probes/env_overlap.py --repeats 5
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ def make_env(num_envs: int, threads: int) -> AtariVectorEnv:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=128, help="vector steps per measurement")
     parser.add_argument("--repeats", type=int, default=5, help="timed measurements of each loop")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")

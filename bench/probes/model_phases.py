@@ -1,4 +1,6 @@
-"""POME's two extra phases against the PPO update, alternated in one process.
+"""Produced docs/results/profile/phases_*.json (its README.md: "The targets, same process").
+
+POME's two extra phases against the PPO update, alternated in one process.
 
 Builds a preset's :class:`pome_cli.learning.learner.Trainer` (a real Atari env stack), trains
 one iteration to record a real rollout (the :class:`wrappers.Rollout` the wrapper hands to
@@ -17,8 +19,8 @@ and reports the medians and the ratios ``model_train / ppo_update`` and
 in the same process, alternated with the current one (A B A B …), on a copy of the same
 weights.
 
-    python bench/model_phases.py --env Breakout --threads 1 --repeats 5
-    python bench/model_phases.py --env Seaquest --baseline /tmp/base --json out.json
+    python bench/probes/model_phases.py --env Breakout --threads 1 --repeats 5
+    python bench/probes/model_phases.py --env Seaquest --baseline /tmp/base --json out.json
 
 Wall times of a shared machine: compare medians of alternated repeats, not single runs.
 """
@@ -30,53 +32,14 @@ import copy
 import json
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
+import _bench_path  # noqa: F401  (puts bench/ on sys.path)
 import torch
-from machine import machine_info  # bench/machine.py, beside this script
-
-
-def record_iteration(preset: str, env: str, threads: int, overrides: list[str]) -> dict[str, Any]:
-    """A trainer after one iteration, with that iteration's rollout and PPO-update arguments."""
-    from pome_cli.learning.learner import Trainer
-    from pome_cli.runs import config as config_mod
-    from pome_cli.runs.run_logger import RunLogger
-
-    cfg = config_mod.resolve(
-        preset, overrides, {"env.id": env, "device": "cpu", "torch_threads": threads}
-    )
-    torch.manual_seed(cfg.seed)
-    trainer = Trainer(cfg)
-    wrapper = trainer.envs
-    captured: dict[str, Any] = {}
-    train_model = wrapper._train_model
-    update = trainer._update
-
-    def capture_rollout(rollout: Any) -> float:
-        captured["rollout"] = rollout
-        return train_model(rollout)
-
-    def capture_update(*args: Any, **kwargs: Any) -> Any:
-        captured["update"] = (copy.deepcopy(args), dict(kwargs))
-        return update(*args, **kwargs)
-
-    wrapper._train_model = capture_rollout
-    trainer._update = capture_update
-    with tempfile.TemporaryDirectory() as tmp:
-        logger = RunLogger(Path(tmp), config={}, run_name="phases", tensorboard=False)
-        trainer.train(Path(tmp), logger, max_iterations=1)
-        logger.close()
-    del wrapper._train_model, trainer._update
-    rollout = captured["rollout"]
-    # The wrapper's buffers are reused by later steps: keep a copy of this rollout.
-    captured["rollout"] = type(rollout)(
-        **{k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in vars(rollout).items()}
-    )
-    captured["trainer"] = trainer
-    return captured
+from kernel_roofline import record_iteration  # bench/kernel_roofline.py
+from machine import machine_info  # bench/machine.py
 
 
 def pome_kwargs(wrapper: Any) -> dict[str, Any]:
@@ -153,7 +116,8 @@ def timed(fn: Any) -> tuple[float, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("--preset", default="atari-nondecay")
     parser.add_argument("--env", default="Breakout")
     parser.add_argument("--threads", type=int, default=1)

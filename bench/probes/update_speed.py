@@ -1,4 +1,6 @@
-"""The PPO update and the rollout's policy step, before and after the learner's speed-ups.
+"""Produced README.md's "The PPO update" figures (Performance; no result file of its own).
+
+The PPO update and the rollout's policy step, before and after the learner's speed-ups.
 
 One process, one real rollout (``atari-ppo`` on Breakout by default), then the variants timed
 alternately (A B C D A B C D …), each from the same agent weights, Adam state and minibatch
@@ -26,9 +28,9 @@ tensor work: one copy into the channels-last buffer, the policy reads it there).
 of its first update and first rollout step (compilation; a fresh inductor cache unless
 ``--warm-cache``), then alternates its update and policy step with the eager ones.
 
-    python bench/update_speed.py --threads 1 --repeats 7 --json update_t1.json
-    python bench/update_speed.py --threads 2 --repeats 7 --compile --markdown update.md
-    python bench/update_speed.py --smoke          # seconds: checks the plumbing
+    python bench/probes/update_speed.py --threads 1 --repeats 7 --json update_t1.json
+    python bench/probes/update_speed.py --threads 2 --repeats 7 --compile --markdown update.md
+    python bench/probes/update_speed.py --smoke          # seconds: checks the plumbing
 """
 
 from __future__ import annotations
@@ -44,6 +46,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import _bench_path  # noqa: F401  (puts bench/ on sys.path, for machine.py)
 
 SMOKE_OVERRIDES = ["env.num_envs=2", "ppo.num_steps=16", "ppo.num_minibatches=2"]
 
@@ -305,7 +309,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     trainer.close()
     if compiled is not None:
         compiled.close()
-    from machine import machine_info  # bench/machine.py, beside this script
+    from machine import machine_info  # bench/machine.py
 
     report.update({
         "machine": machine_info("cpu"),
@@ -353,7 +357,8 @@ def markdown(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("--preset", default="atari-ppo")
     parser.add_argument("--env", default="Breakout")
     parser.add_argument("--threads", type=int, default=1)

@@ -1,4 +1,6 @@
-"""The dynamics model's gradient clip: held-out L_T with the clip at each value of ``--clips``.
+"""Produced docs/results/model_clip/ (README.md and its three JSON files).
+
+The dynamics model's gradient clip: held-out L_T with the clip at each value of ``--clips``.
 
 Plays a trained checkpoint's policy (:mod:`policy_rollouts`), then, for each model seed and
 each clip of ``--clips`` (a number, or ``none`` for no clipping), builds the env's default
@@ -26,7 +28,7 @@ takes its square root and also records the norm of the gradient Adam is about to
 post-clip norm (``max_post_clip_norm``, which must be ``min(pre, clip)``: a check that the
 two hooks see the trainer's gradient).
 
-    python bench/model_clip.py CHECKPOINT --clips 0.5 50 none \
+    python bench/probes/model_clip.py CHECKPOINT --clips 0.5 50 none \
         --json docs/results/model_clip/breakout.json
 """
 
@@ -39,10 +41,11 @@ import statistics
 import time
 from pathlib import Path
 
+import _bench_path  # noqa: F401  (puts bench/ on sys.path, for machine.py)
 import numpy as np
 import torch
 from gymnasium import spaces
-from machine import machine_info  # bench/machine.py, beside this script
+from machine import machine_info  # bench/machine.py
 from policy_rollouts import Transitions, collect, load_policy
 from torch import nn
 
@@ -248,7 +251,8 @@ def summarise(runs: dict[str, dict[str, dict]], clips: list[float | None]) -> di
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[1].split("\n")[0],
+                                     epilog=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument("--checkpoint-label", help="what the JSON calls the checkpoint "
                         "(default: the path as given)")

@@ -1,6 +1,7 @@
 """Rollouts of a trained checkpoint's policy, recorded as the POME wrapper sees them.
 
-Shared by ``bench/model_signal.py`` and ``bench/value_precision.py``: both need transitions
+Shared by the probes ``bench/probes/model_clip.py``, ``model_signal.py`` and
+``value_precision.py`` (a helper: no result of its own): they need transitions
 of a trained Atari policy (a fresh network's ``|V|`` and its state distribution are not
 realistic), recorded with the env stack of the checkpoint's own config.
 """
