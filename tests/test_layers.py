@@ -53,8 +53,12 @@ def test_imports_go_downwards(path: Path) -> None:
 
 
 def test_the_report_does_not_import_the_sweep_driver() -> None:
-    modules = imported_modules(ROOT / "experiments" / "report.py")
-    assert not any(m.startswith("pome_cli.experiments.sweep.driver") for m in modules), modules
+    paths = sorted((ROOT / "experiments" / "report").glob("*.py"))
+    assert len(paths) > 5  # the report's package
+    for path in paths:
+        modules = imported_modules(path)
+        assert not any(m.startswith("pome_cli.experiments.sweep.driver") for m in modules), (
+            path.name, modules)
 
 
 def test_the_check_sees_an_upward_import(tmp_path: Path) -> None:
