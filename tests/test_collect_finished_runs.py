@@ -1,0 +1,71 @@
+"""``docs/results/collect_finished_runs.py``: finished runs' CSVs and config into a committed
+result folder, never checkpoints; an identical run already there is left alone, another one
+refused in one line."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "docs" / "results" / "collect_finished_runs.py"
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("collect_finished_runs", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _run(sweep: Path, key: str, scores: list[float], finished: bool = True) -> Path:
+    run = sweep / key
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yaml").write_text("seed: 1\n")
+    (run / "metrics.csv").write_text("global_step\n128\n")
+    rows = "".join(f"{128 * (i + 1)},{s}\n" for i, s in enumerate(scores))
+    (run / "episodes.csv").write_text("global_step,score\n" + rows)
+    (run / "checkpoints" / "latest.pt").write_bytes(b"x")
+    if finished:
+        (run / "checkpoints" / "final.pt").write_bytes(b"x")
+    return run
+
+
+def test_finished_runs_are_copied_without_checkpoints(tmp_path: Path, capsys) -> None:
+    collect = _module()
+    sweep, into = tmp_path / "sweep", tmp_path / "runs"
+    _run(sweep, "minatar-ppo/MinAtar-Breakout/seed1", [1.0, 3.0])
+    _run(sweep, "minatar-ppo/MinAtar-Breakout/seed2", [2.0], finished=False)
+    assert collect.main([str(sweep), "--into", str(into)]) == 0
+    out = capsys.readouterr().out
+    assert out == "minatar-ppo/MinAtar-Breakout/seed1: 2 games, last-100 mean 2.00\n"
+    copied = into / "minatar-ppo/MinAtar-Breakout/seed1"
+    assert sorted(p.name for p in copied.iterdir()) == ["config.yaml", "episodes.csv",
+                                                        "metrics.csv"]
+    assert not (into / "minatar-ppo/MinAtar-Breakout/seed2").exists()  # not finished
+    assert not list(copied.parent.glob(".*"))  # no staging directory left behind
+    # Again: the identical run is left alone.
+    assert collect.main([str(sweep), "--into", str(into)]) == 0
+    assert capsys.readouterr().out == ""
+
+
+def test_another_run_of_the_same_key_is_refused(tmp_path: Path, capsys) -> None:
+    collect = _module()
+    into = tmp_path / "runs"
+    _run(tmp_path / "a", "p/env/seed1", [1.0])
+    _run(tmp_path / "b", "p/env/seed1", [5.0])
+    assert collect.main([str(tmp_path / "a"), "--into", str(into)]) == 0
+    capsys.readouterr()
+    assert collect.main([str(tmp_path / "b"), "--into", str(into)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "already holds another run of p/env/seed1" in err
+    assert "episodes.csv" in err
+    assert (into / "p/env/seed1/episodes.csv").read_text().endswith("128,1.0\n")
+
+
+@pytest.mark.parametrize("missing", ["nothing-here"])
+def test_a_missing_sweep_directory_is_one_line(tmp_path: Path, capsys, missing: str) -> None:
+    collect = _module()
+    assert collect.main([str(tmp_path / missing), "--into", str(tmp_path / "runs")]) == 2
+    assert capsys.readouterr().err == f"error: {tmp_path / missing} is not a directory\n"
