@@ -18,6 +18,10 @@ VARIANTS=(minatar-ppo minatar-pome "$HERE/variants/pome-reward-driven.yaml"
           "$HERE/variants/pome-alpha1.0.yaml")
 for variant in "${VARIANTS[@]}"; do
   name=$(basename "$variant" .yaml)
+  # A variant whose 25 runs are all committed is done (its sweep directory may be gone: a
+  # new machine has only what is committed).
+  done_runs=$(find "$HERE/runs/$name" -name episodes.csv 2>/dev/null | wc -l)
+  if [ "$done_runs" -ge 25 ]; then echo "$name: all 25 runs committed"; continue; fi
   pome sweep --presets "$variant" --envs "$GAMES" --seeds 1,2,3,4,5 --out "$OUT/$name" \
     --cpus-per-run 1 --max-concurrent 2
   python docs/results/collect_finished_runs.py "$OUT/$name" --into "$HERE/runs"
