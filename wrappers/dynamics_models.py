@@ -39,6 +39,7 @@ from gymnasium import spaces
 from torch import nn
 
 from wrappers.choices import FRAME_PREDICTIONS
+from wrappers.pome_core import _check_bool
 from wrappers.tensor_layout import convolution_input
 
 __all__ = [
@@ -707,12 +708,6 @@ class VectorDynamicsModel(nn.Module):
         h = self.body(torch.cat([obs, a], dim=-1))
         features = detached_features(h) if self.detach_reward else h
         return obs + self.delta_head(h), self.reward_head(features).squeeze(-1)
-
-
-def _check_bool(name: str, value: object) -> bool:
-    if not isinstance(value, bool):
-        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
-    return value
 
 
 def _is_channels_first_image(space: spaces.Box) -> bool:

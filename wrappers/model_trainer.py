@@ -19,6 +19,7 @@ from wrappers.pome_core import (
     Rollout,
     _autocast,
     _check_autocast_dtype,
+    _check_choice,
     _check_grad_norm,
     _check_non_negative,
     _check_positive_int,
@@ -107,11 +108,7 @@ class DynamicsModelTrainer:
         self.max_grad_norm = _check_grad_norm("max_grad_norm", max_grad_norm)
         self.autocast_dtype = _check_autocast_dtype(autocast_dtype)
         self.obs_scale = obs_scale
-        if objective not in MODEL_OBJECTIVES:
-            raise ValueError(
-                f"unknown objective {objective!r}; expected one of {', '.join(MODEL_OBJECTIVES)}"
-            )
-        self.objective = objective
+        self.objective = _check_choice("objective", objective, MODEL_OBJECTIVES)
         self.generator = torch.Generator()
         self.generator.manual_seed(
             seed if seed is not None else int(np.random.SeedSequence().entropy % 2**63)

@@ -77,6 +77,18 @@ def _check_non_negative(name: str, value: float) -> float:
     return value
 
 
+def _check_bool(name: str, value: object) -> bool:
+    if not isinstance(value, bool):
+        raise TypeError(f"{name} must be a bool, got {type(value).__name__}")
+    return value
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise ValueError(f"unknown {name} {value!r}; expected one of {', '.join(choices)}")
+    return value
+
+
 def _check_grad_norm(name: str, value: float | None) -> float | None:
     if value is not None and not value > 0:
         raise ValueError(f"{name} must be > 0, got {value}")
@@ -462,8 +474,7 @@ def compute_pome(
     alpha = _check_non_negative("alpha", alpha)
     value_batch_size = _check_positive_int("value_batch_size", value_batch_size)
     _check_autocast_dtype(autocast_dtype)
-    if not isinstance(clip_bonus, bool):
-        raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
+    _check_bool("clip_bonus", clip_bonus)
     rollout.check()
     if obs_scale is None:
         obs_scale = default_obs_scale(rollout.obs)

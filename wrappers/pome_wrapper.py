@@ -27,6 +27,8 @@ from wrappers.pome_core import (
     Rollout,
     ValueFn,
     _check_autocast_dtype,
+    _check_bool,
+    _check_choice,
     _check_grad_norm,
     _check_non_negative,
     _check_positive_int,
@@ -239,15 +241,8 @@ class PomeVectorWrapper(VectorWrapper):
             raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
         if not isinstance(info_key, str) or not info_key:
             raise ValueError("info_key must be a non-empty string")
-        if not isinstance(clip_bonus, bool):
-            raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
-        if model_objective not in MODEL_OBJECTIVES:
-            raise ValueError(
-                f"unknown model_objective {model_objective!r}; expected one of "
-                f"{', '.join(MODEL_OBJECTIVES)}"
-            )
-        self.clip_bonus = clip_bonus
-        self.model_objective = model_objective
+        self.clip_bonus = _check_bool("clip_bonus", clip_bonus)
+        self.model_objective = _check_choice("model_objective", model_objective, MODEL_OBJECTIVES)
         self.value_fn = value_fn
         self.num_steps = _check_positive_int("num_steps", num_steps)
         self.gamma = _check_unit_interval("gamma", gamma)

@@ -62,7 +62,14 @@ from torch import nn
 from wrappers.choices import MODEL_OBJECTIVES
 from wrappers.dynamics_models import build_dynamics_model, observation_scale
 from wrappers.model_trainer import DynamicsModelTrainer
-from wrappers.pome_core import TARGETS, PomeResult, Rollout, compute_pome
+from wrappers.pome_core import (
+    TARGETS,
+    PomeResult,
+    Rollout,
+    _check_bool,
+    _check_choice,
+    compute_pome,
+)
 from wrappers.pome_wrapper import FORCED_ACTION_KEY
 
 _EXTRA_HINT = (
@@ -245,15 +252,8 @@ class PomeCallback(BaseCallback):
         model_loss_coef = float(model_loss_coef)
         if not math.isfinite(model_loss_coef) or model_loss_coef < 0:
             raise ValueError(f"model_loss_coef must be >= 0, got {model_loss_coef}")
-        if not isinstance(clip_bonus, bool):
-            raise TypeError(f"clip_bonus must be a bool, got {type(clip_bonus).__name__}")
-        if model_objective not in MODEL_OBJECTIVES:
-            raise ValueError(
-                f"unknown model_objective {model_objective!r}; expected one of "
-                f"{', '.join(MODEL_OBJECTIVES)}"
-            )
-        self.clip_bonus = clip_bonus
-        self.model_objective = model_objective
+        self.clip_bonus = _check_bool("clip_bonus", clip_bonus)
+        self.model_objective = _check_choice("model_objective", model_objective, MODEL_OBJECTIVES)
         self.alpha = alpha
         self.target = target
         self.alpha_schedule = alpha_schedule
