@@ -64,6 +64,24 @@ def test_another_run_of_the_same_key_is_refused(tmp_path: Path, capsys) -> None:
     assert (into / "p/env/seed1/episodes.csv").read_text().endswith("128,1.0\n")
 
 
+def test_keep_committed_keeps_the_committed_copy_of_a_rerun(tmp_path: Path, capsys) -> None:
+    collect = _module()
+    into = tmp_path / "runs"
+    _run(tmp_path / "a", "p/env/seed1", [1.0])
+    _run(tmp_path / "b", "p/env/seed1", [5.0])  # the same config, rerun: other scores
+    assert collect.main([str(tmp_path / "a"), "--into", str(into)]) == 0
+    capsys.readouterr()
+    assert collect.main([str(tmp_path / "b"), "--into", str(into), "--keep-committed"]) == 0
+    assert capsys.readouterr().out == ("p/env/seed1: kept the committed copy (episodes.csv of "
+                                       "this rerun differ)\n")
+    assert (into / "p/env/seed1/episodes.csv").read_text().endswith("128,1.0\n")
+    # Another config under the same key is still refused.
+    other = _run(tmp_path / "c", "p/env/seed1", [1.0])
+    (other / "config.yaml").write_text("seed: 1\nlr: 0.1\n")
+    assert collect.main([str(tmp_path / "c"), "--into", str(into), "--keep-committed"]) == 2
+    assert "config.yaml" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("missing", ["nothing-here"])
 def test_a_missing_sweep_directory_is_one_line(tmp_path: Path, capsys, missing: str) -> None:
     collect = _module()

@@ -4,8 +4,11 @@ A finished run (its ``checkpoints/final.pt`` written) gives its ``config.yaml``,
 ``metrics.csv`` and ``episodes.csv`` — never its checkpoints or TensorBoard files — to
 ``INTO/<preset>/<env>/seed<k>/``, which is what ``pome report`` reads from committed files.
 A run already there with the same files is left alone; one that differs is refused (one line,
-exit 2), since a result folder takes each (preset, env, seed) once. Prints one line per run
-copied: its key, games and the mean raw score of its last 100 games.
+exit 2), since a result folder takes each (preset, env, seed) once. With ``--keep-committed``,
+a rerun of a committed run (the same ``config.yaml``: a sweep on a new machine starts again the
+runs of a variant that was only partly done) keeps the committed copy, with a line saying so;
+one with another ``config.yaml`` is still refused. Prints one line per run copied: its key,
+games and the mean raw score of its last 100 games.
 
     python docs/results/collect_finished_runs.py sweeps/minatar_study/minatar-ppo \\
         --into docs/results/minatar_study/runs
@@ -38,8 +41,12 @@ def last_games_mean(episodes: Path, games: int = 100) -> tuple[int, float]:
     return len(scores), (sum(tail) / len(tail) if tail else float("nan"))
 
 
-def collect(sweep_dir: Path, into: Path) -> list[str]:
-    """Copies every finished run of ``sweep_dir`` not yet in ``into``; returns the lines."""
+def collect(sweep_dir: Path, into: Path, keep_committed: bool = False) -> list[str]:
+    """Copies every finished run of ``sweep_dir`` not yet in ``into``; returns the lines.
+
+    ``keep_committed``: a finished run whose ``config.yaml`` equals the committed one's, but
+    whose CSVs differ, keeps the committed copy (a line says so) instead of being refused.
+    """
     lines = []
     for run in finished_runs(sweep_dir):
         key = run.relative_to(sweep_dir)
@@ -49,7 +56,10 @@ def collect(sweep_dir: Path, into: Path) -> list[str]:
             raise SystemExit(f"error: {run} is finished but has no {', '.join(missing)}")
         if dest.exists():
             differ = [n for n in FILES if not filecmp.cmp(run / n, dest / n, shallow=False)]
-            if differ:
+            if differ and keep_committed and "config.yaml" not in differ:
+                lines.append(f"{key}: kept the committed copy ({', '.join(differ)} of this "
+                             "rerun differ)")
+            elif differ:
                 raise SystemExit(f"error: {dest} already holds another run of {key} "
                                  f"({', '.join(differ)} differ); leave one of them out")
             continue
@@ -68,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweeps", nargs="+", type=Path, help="sweep directories")
     parser.add_argument("--into", type=Path, required=True, help="the committed result folder")
+    parser.add_argument("--keep-committed", action="store_true",
+                        help="a rerun of a committed run (same config.yaml) keeps "
+                             "the committed copy")
     args = parser.parse_args(argv)
     for sweep_dir in args.sweeps:
         if not sweep_dir.is_dir():
@@ -75,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         for sweep_dir in args.sweeps:
-            for line in collect(sweep_dir, args.into):
+            for line in collect(sweep_dir, args.into, args.keep_committed):
                 print(line)
     except SystemExit as exc:
         print(exc, file=sys.stderr)

@@ -24,5 +24,5 @@ for variant in "${VARIANTS[@]}"; do
   if [ "$done_runs" -ge 25 ]; then echo "$name: all 25 runs committed"; continue; fi
   pome sweep --presets "$variant" --envs "$GAMES" --seeds 1,2,3,4,5 --out "$OUT/$name" \
     --cpus-per-run 1 --max-concurrent 2
-  python docs/results/collect_finished_runs.py "$OUT/$name" --into "$HERE/runs"
+  python docs/results/collect_finished_runs.py "$OUT/$name" --into "$HERE/runs" --keep-committed
 done
