@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 from pome_cli.experiments.sweep.estimate import (
@@ -44,7 +45,7 @@ from pome_cli.experiments.sweep.ray_backend import (
     ray_session,
 )
 from pome_cli.experiments.sweep.state import SweepRecord, now, record_attempt
-from pome_cli.experiments.sweep.worker import execute_run
+from pome_cli.experiments.sweep.worker import STOP_WAIT, execute_run
 from pome_cli.runs.formatting import duration, integer
 from pome_cli.runs.layout import RunLayout
 from pome_cli.runs.run_state import run_progress
@@ -180,14 +181,28 @@ class SweepDriver:
             self._last_save = time.monotonic()
             self.record.save()
 
-    def stop(self, timeout: float = 60.0) -> None:
-        """Cancels the runs in flight (each writes latest.pt) and records them as stopped."""
+    def stop(self, timeout: float = STOP_WAIT + 10.0) -> None:
+        """Stops the runs in flight (each writes latest.pt) and records them as stopped.
+
+        Two requests, either enough: each run's stop file is written (its task polls for it)
+        and its task is cancelled (``ray.cancel``). Then it waits up to ``timeout`` s for the
+        tasks to end, since Ray kills a worker's processes once the driver is gone.
+        """
         refs = list(self.inflight)
+        stop_files = [Path(self.jobs[key]["stop_file"]) for key in self.inflight.values()
+                      if self.jobs[key].get("stop_file")]
+        for path in stop_files:
+            with contextlib.suppress(OSError):
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.touch()
         for ref in refs:
             with contextlib.suppress(Exception):
                 self.ray.cancel(ref)
         with contextlib.suppress(Exception):
             self.ray.wait(refs, num_returns=len(refs), timeout=timeout)
+        for path in stop_files:
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
         for ref in refs:
             key = self.inflight.pop(ref)
             entry = self.record.runs[key]

@@ -1,5 +1,5 @@
-"""What each run of a sweep is given to do: its directory, its log and the two ``pome run``
-command lines (to start it, and to resume it), built once by the driver.
+"""What each run of a sweep is given to do: its directory, its log, its stop-request file and
+the two ``pome run`` command lines (to start it, and to resume it), built once by the driver.
 
 Resources become config: a run's ``torch_threads`` and ``env.num_threads`` are its CPUs
 (unless overridden), and ``--device`` follows ``--gpus-per-run``.
@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pome_cli.experiments.sweep.plan import RunSpec
-from pome_cli.experiments.sweep.state import log_path
+from pome_cli.experiments.sweep.state import log_path, stop_request_path
 
 
 def run_commands(spec: RunSpec, run_dir: Path, extra: list[str], overrides: list[str],
@@ -45,6 +45,7 @@ def build_jobs(out: Path, specs: list[RunSpec], overrides: list[str],
         spec.key: {
             "run_dir": str(out / spec.key),
             "log": str(log_path(out, spec.key)),
+            "stop_file": str(stop_request_path(out, spec.key)),
             **run_commands(spec, out / spec.key, extra, overrides, total_timesteps, device),
         }
         for spec in specs

@@ -41,6 +41,11 @@ def log_path(out: Path, key: str) -> Path:
     return Path(out) / LOG_DIR / f"{key}.log"
 
 
+def stop_request_path(out: Path, key: str) -> Path:
+    """The file whose existence asks the attempt at run ``key`` to stop (beside its log)."""
+    return Path(out) / LOG_DIR / f"{key}.stop"
+
+
 def read_sweep_file(out: Path) -> dict[str, Any] | None:
     """The parsed ``sweep.json`` of ``out``, or ``None`` when there is none."""
     path = Path(out) / SWEEP_FILE

@@ -4,9 +4,13 @@ to the run's log.
 The task (:func:`execute_run`) runs on a Ray worker: it waits until no process of a previous
 attempt holds the log (see :func:`hold_log`), decides whether to start the run anew or
 resume it, writes the attempt's header line to the log, and runs the command with the child
-set up to see SIGINT/SIGTERM and, on Linux, to get SIGTERM when its worker dies. A
-``KeyboardInterrupt`` (``ray.cancel``) stops the run with SIGINT, which writes
-``latest.pt``. libc is loaded on the first attempt, not when this module is imported.
+set up to see SIGINT/SIGTERM and, on Linux, to get SIGTERM when its worker dies. The
+driver stops a run in two ways, either enough: it writes the job's ``stop_file`` (polled
+every half second) and it calls ``ray.cancel`` (a ``KeyboardInterrupt`` here). Either way the
+run gets SIGINT, which writes ``latest.pt``, and up to :data:`STOP_WAIT` seconds to exit; a
+second interrupt does not cut that wait short (the Ray worker's exit would kill the run before
+its checkpoint is written). libc is loaded on the first attempt, not when this module is
+imported.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ OUTPUT_BYTES = 16384
 """How much of the attempt's output is read back to find its error."""
 PREVIOUS_ATTEMPT_WAIT = 300.0
 """Seconds an attempt waits for a previous attempt's process to let go of the log."""
+STOP_WAIT = 120.0
+"""Seconds a stopped run gets to write ``latest.pt`` and exit before it is killed."""
 PR_SET_PDEATHSIG = 1
 
 
@@ -95,8 +101,10 @@ def execute_run(job: dict[str, Any]) -> dict[str, Any]:
     """Runs (or resumes) one run as a subprocess and says how it ended.
 
     ``job``: ``run_dir`` and ``log`` (absolute paths), ``new`` and ``resume`` (the two
-    commands), and ``attempt``, ``attempts`` and ``previous`` (this attempt's number, the
-    most there will be, and how the one before ended) for the log's header. A run directory
+    commands), ``stop_file`` (optional: the path whose existence stops the run; a stale one
+    from an earlier sweep is removed before the run starts), and ``attempt``, ``attempts``
+    and ``previous`` (this attempt's number, the most there will be, and how the one before
+    ended) for the log's header. A run directory
     with its final checkpoint is not touched; one with its config is resumed (from
     ``latest.pt``, or from the start when there is none yet); otherwise the run starts anew.
     An attempt that wrote the final checkpoint is ``finished`` whatever its exit code; its
@@ -114,6 +122,9 @@ def execute_run(job: dict[str, Any]) -> dict[str, Any]:
             return _result("failed", error, "wait", None, run_dir, "", started)
         if layout.is_finished():  # the process that held the log finished the run
             return _result("finished", None, "skip", 0, run_dir, "", started)
+        stop_file = Path(job["stop_file"]) if job.get("stop_file") else None
+        if stop_file is not None:
+            stop_file.unlink(missing_ok=True)  # a request of an earlier, stopped sweep
         action = "resume" if layout.is_run_dir() else "new"
         cmd = job[action]
         header = attempt_header(cmd, int(job.get("attempt", 1)), int(job.get("attempts", 1)),
@@ -121,7 +132,7 @@ def execute_run(job: dict[str, Any]) -> dict[str, Any]:
         f.write((("\n" if _ends_mid_line(log) else "") + header).encode())
         f.flush()
         offset = f.tell()
-        code = _run_subprocess(cmd, f)
+        code = _run_subprocess(cmd, f, stop_file)
     with log.open("rb") as f:
         f.seek(offset)
         output = f.read()[-OUTPUT_BYTES:].decode(errors="replace")
@@ -140,7 +151,7 @@ def _ends_mid_line(path: Path) -> bool:
         return f.read(1) != b"\n"
 
 
-def _run_subprocess(cmd: list[str], log: IO[bytes]) -> int:
+def _run_subprocess(cmd: list[str], log: IO[bytes], stop_file: Path | None = None) -> int:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     setup = functools.partial(_child_setup, libc()) if os.name == "posix" else None
     proc = subprocess.Popen(
@@ -149,17 +160,30 @@ def _run_subprocess(cmd: list[str], log: IO[bytes]) -> int:
     )
     try:
         # Short waits, not one blocking wait: ray.cancel raises KeyboardInterrupt in this
-        # thread between bytecodes, which a blocking waitpid would never reach.
+        # thread between bytecodes, which a blocking waitpid would never reach; and the stop
+        # file is looked for between them.
         while True:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 return proc.wait(timeout=0.5)
+            if stop_file is not None and stop_file.exists():
+                return stop_process(proc)
     except KeyboardInterrupt:
-        proc.send_signal(signal.SIGINT)
+        return stop_process(proc)
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout: float = STOP_WAIT) -> int:
+    """SIGINT (a run writes ``latest.pt`` and exits), then up to ``timeout`` s for it to
+    exit, killed after that; further interrupts meanwhile are ignored. Its exit code."""
+    proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout
+    while True:
         try:
-            return proc.wait(timeout=120)
+            return proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
             proc.kill()
             return proc.wait()
+        except KeyboardInterrupt:
+            continue
 
 
 def _result(state: str, error: str | None, action: str, code: int | None, run_dir: Path,
