@@ -89,3 +89,66 @@ def test_every_job_names_its_stop_file_beside_its_log(tmp_path: Path) -> None:
     assert jobs[spec.key]["stop_file"] == str(stop_request_path(tmp_path, spec.key))
     assert Path(jobs[spec.key]["stop_file"]).with_suffix(".log") == Path(jobs[spec.key]["log"])
 
+
+
+class ThreadRay:
+    """Ray as the driver's ``stop`` uses it, each task on a thread of this process, with a
+    ``cancel`` that never reaches the task (as a clean-clone CI run once saw of Ray's)."""
+
+    def __init__(self) -> None:
+        self.threads: dict[int, threading.Thread] = {}
+        self.results: dict[int, dict[str, Any]] = {}
+
+    def submit(self, job: dict[str, Any]) -> int:
+        ref = len(self.threads)
+        thread = threading.Thread(target=lambda: self.results.__setitem__(ref, execute_run(job)))
+        self.threads[ref] = thread
+        thread.start()
+        return ref
+
+    def cancel(self, ref: int) -> None:
+        pass
+
+    def wait(self, refs: list[int], num_returns: int, timeout: float) -> tuple[list, list]:
+        deadline = time.monotonic() + timeout
+        for ref in refs:
+            self.threads[ref].join(timeout=max(0.0, deadline - time.monotonic()))
+        ready = [ref for ref in refs if not self.threads[ref].is_alive()]
+        return ready, [ref for ref in refs if ref not in ready]
+
+    def get(self, ref: int) -> dict[str, Any]:
+        return self.results[ref]
+
+
+def test_the_driver_stops_its_runs_even_if_ray_cancel_never_arrives(tmp_path: Path) -> None:
+    from pome_cli.experiments.sweep.driver import SweepDriver
+    from pome_cli.experiments.sweep.plan import build_plan
+    from pome_cli.experiments.sweep.progress import SweepProgress
+    from pome_cli.experiments.sweep.state import SweepRecord
+
+    out = tmp_path / "sweep"
+    plan, specs = build_plan(["cartpole-ppo"], ["CartPole-v1"], [1, 2], None, [])
+    record = SweepRecord.open(out, plan, specs)
+    script = tmp_path / "fake_run.py"
+    script.write_text(RUN_SCRIPT)
+    jobs = {}
+    for spec in specs:
+        cmd = [sys.executable, str(script), str(out / spec.key), "100000"]
+        jobs[spec.key] = {**build_jobs(out, [spec], [], None, 1.0, 0.0)[spec.key],
+                          "new": cmd, "resume": cmd}
+    ray = ThreadRay()
+    with SweepProgress(len(specs)) as progress:
+        driver = SweepDriver(record, specs, jobs, ray.submit, ray, 2, progress)
+        for spec in specs:
+            driver._start(spec.key)
+        logs = [Path(jobs[spec.key]["log"]) for spec in specs]
+        deadline = time.monotonic() + 60
+        while not all("training" in (p.read_text() if p.exists() else "") for p in logs):
+            assert time.monotonic() < deadline, "the runs never started"
+            time.sleep(0.1)
+        driver.stop(timeout=60)
+    for spec in specs:
+        assert (out / spec.key / "checkpoints" / "latest.pt").read_bytes() == b"latest"
+        assert record.runs[spec.key]["state"] == "interrupted"
+        assert not Path(jobs[spec.key]["stop_file"]).exists()  # removed after the stop
+    assert not driver.inflight
