@@ -465,8 +465,7 @@ def compute_pome(
     started = time.perf_counter()
     if not callable(value_fn):
         raise TypeError(f"value_fn must be callable, got {type(value_fn).__name__}")
-    if target not in TARGETS:
-        raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+    _check_choice("target", target, TARGETS)
     if dynamics_model is None and target != "model_free":
         raise ValueError(f"target {target!r} needs a dynamics_model")
     gamma = _check_unit_interval("gamma", gamma)

@@ -237,8 +237,7 @@ class PomeVectorWrapper(VectorWrapper):
         super().__init__(env)
         if not callable(value_fn):
             raise TypeError(f"value_fn must be callable, got {type(value_fn).__name__}")
-        if target not in TARGETS:
-            raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+        _check_choice("target", target, TARGETS)
         if not isinstance(info_key, str) or not info_key:
             raise ValueError("info_key must be a non-empty string")
         self.clip_bonus = _check_bool("clip_bonus", clip_bonus)

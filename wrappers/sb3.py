@@ -221,8 +221,7 @@ class PomeCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
-        if target not in TARGETS:
-            raise ValueError(f"unknown target {target!r}; expected one of {', '.join(TARGETS)}")
+        _check_choice("target", target, TARGETS)
         alpha = float(alpha)
         if not math.isfinite(alpha) or alpha < 0:
             raise ValueError(f"alpha must be a finite number >= 0, got {alpha}")
