@@ -291,3 +291,24 @@ def test_a_mujoco_env_state_round_trips_bit_for_bit(env_id: str) -> None:
         assert (d1 == d2).all() and (t1 == t2).all()
     envs.close()
     other.close()
+
+
+def test_mujoco_s_warnings_leave_no_log_file_in_the_working_directory(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The v4 models warn (a deprecated ``settotalmass``) when compiled: on the console only,
+    never as a ``MUJOCO_LOG.TXT`` beside the user's files."""
+    mujoco = pytest.importorskip("mujoco")
+    if not hasattr(mujoco, "MjLogConfig"):
+        pytest.skip("this MuJoCo has no log configuration (4.1 and later)")
+    from pome_cli.envs.factory import make_envs
+
+    monkeypatch.chdir(tmp_path)
+    log = mujoco.MjLogConfig.get()
+    log.logto_file = True  # MuJoCo's default, whatever an earlier test set
+    log.set()
+    cfg = config_mod.resolve("mujoco-ppo", ["env.id=HalfCheetah-v4", "env.num_envs=1"])
+    envs, _ = make_envs(cfg.env)
+    envs.reset(seed=0)
+    envs.close()
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    assert not mujoco.MjLogConfig.get().logto_file

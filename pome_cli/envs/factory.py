@@ -218,6 +218,8 @@ def make_envs(
         kwargs["max_episode_steps"] = env_cfg.max_episode_steps
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
+    if _is_mujoco(spec.name):
+        _mujoco_log_to_console_only()
     try:
         base = gym.make_vec(
             spec.name,
@@ -229,6 +231,29 @@ def make_envs(
     except gym.error.DependencyNotInstalled as exc:
         raise UserError(_missing_dependency(spec.name, exc)) from None
     return EpisodeStatistics(base), spec
+
+
+def _is_mujoco(env_id: str) -> bool:
+    """Whether a registered Gymnasium id is one of its MuJoCo envs."""
+    import gymnasium as gym
+
+    return env_id in gym.registry and "mujoco" in str(gym.spec(env_id).entry_point)
+
+
+def _mujoco_log_to_console_only() -> None:
+    """MuJoCo's warnings (the v4 models' deprecated ``settotalmass`` among them) go to the
+    console only, not also to a ``MUJOCO_LOG.TXT`` in the working directory."""
+    try:
+        import mujoco
+    except ImportError:  # the env's own make says what is missing
+        return
+    log_config = getattr(mujoco, "MjLogConfig", None)  # MuJoCo 4.1 and later
+    if log_config is None:
+        return
+    log = log_config.get()
+    if log.logto_file:
+        log.logto_file = False
+        log.set()
 
 
 def _missing_dependency(env_id: str, exc: Exception) -> str:
