@@ -90,7 +90,6 @@ def test_every_job_names_its_stop_file_beside_its_log(tmp_path: Path) -> None:
     assert Path(jobs[spec.key]["stop_file"]).with_suffix(".log") == Path(jobs[spec.key]["log"])
 
 
-
 class ThreadRay:
     """Ray as the driver's ``stop`` uses it, each task on a thread of this process, with a
     ``cancel`` that never reaches the task (as a clean-clone CI run once saw of Ray's)."""

@@ -218,7 +218,7 @@ def make_envs(
         kwargs["max_episode_steps"] = env_cfg.max_episode_steps
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
-    if _is_mujoco(spec.name):
+    if is_mujoco(spec.name):
         _mujoco_log_to_console_only()
     try:
         base = gym.make_vec(
@@ -233,7 +233,7 @@ def make_envs(
     return EpisodeStatistics(base), spec
 
 
-def _is_mujoco(env_id: str) -> bool:
+def is_mujoco(env_id: str) -> bool:
     """Whether a registered Gymnasium id is one of its MuJoCo envs."""
     import gymnasium as gym
 
@@ -258,10 +258,7 @@ def _mujoco_log_to_console_only() -> None:
 
 def _missing_dependency(env_id: str, exc: Exception) -> str:
     """One line for a Gymnasium env whose simulator is not installed."""
-    import gymnasium as gym
-
-    entry = str(gym.spec(env_id).entry_point)
-    if "mujoco" in entry:
+    if is_mujoco(env_id):
         return (f"{env_id} needs MuJoCo: pip install -e \".[mujoco]\" (in the pome checkout), "
                 "which installs Gymnasium's MuJoCo envs and the simulator")
     first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -264,9 +264,9 @@ def _normalized(envs: Any, cfg: Any, state: dict[str, Any], checkpoint: Path) ->
 def _headless_mujoco_gl(env_id: str) -> None:
     """MuJoCo renders off screen through EGL unless ``MUJOCO_GL`` says otherwise (its default,
     GLFW, needs a display). Set before the env, and so MuJoCo's renderer, is built."""
-    import gymnasium as gym
+    from pome_cli.envs.factory import is_mujoco
 
-    if env_id in gym.registry and "mujoco" in str(gym.spec(env_id).entry_point):
+    if is_mujoco(env_id):
         os.environ.setdefault("MUJOCO_GL", "egl")
 
 
