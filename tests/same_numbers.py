@@ -10,6 +10,8 @@ Regenerate only for a change that is meant to move the numbers, and say so in it
 from __future__ import annotations
 
 import csv
+import hashlib
+import importlib.metadata
 import json
 import sys
 import tempfile
@@ -39,6 +41,28 @@ VOLATILE = ("charts/SPS",)
 """Columns that measure time, left out of the comparison (with every ``time/*`` column)."""
 
 
+def environment() -> dict[str, str]:
+    """What the frozen numbers depend on besides the code: the versions of the packages whose
+    kernels compute them and the CPU's instruction sets (compiled and NumPy kernels pick their
+    code by them; the MuJoCo run's numbers differ between two AVX-512 CPUs)."""
+    try:
+        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("flags"))
+    except (OSError, StopIteration):
+        flags = ""
+    versions = {}
+    for package in ("torch", "numpy", "mujoco", "gymnasium", "ale-py", "MinAtar"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            versions[package] = "absent"
+    return {
+        **versions,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpu_flags_sha1": hashlib.sha1(" ".join(sorted(flags.split())).encode()).hexdigest(),
+    }
+
+
 def batch_size(args: tuple[str, ...]) -> int:
     values = dict(a.split("=", 1) for a in args if "=" in a)
     return int(values["env.num_envs"]) * int(values["ppo.num_steps"])
@@ -53,12 +77,13 @@ def stable_rows(metrics_csv: Path) -> list[dict[str, str]]:
         ]
 
 
-def run(family: str, run_dir: Path) -> list[dict[str, str]]:
-    """Runs ``family``'s eight iterations into ``run_dir``; its stable metrics rows."""
+def run(family: str, run_dir: Path, *overrides: str) -> list[dict[str, str]]:
+    """Runs ``family``'s eight iterations into ``run_dir`` (with ``overrides``, e.g.
+    ``model_fit=inline``); its stable metrics rows."""
     args = RUNS[family]
     proc = run_pome(
         "run", *args, "--seed", "1", "--total-timesteps", str(ITERATIONS * batch_size(args)),
-        "--run-dir", str(run_dir), "torch_threads=1", timeout=300,
+        "--run-dir", str(run_dir), "torch_threads=1", *overrides, timeout=300,
     )
     if proc.returncode != 0:
         raise RuntimeError(f"{family}: pome run failed:\n{proc.stderr[-2000:]}")
@@ -74,7 +99,7 @@ def main() -> None:
     for family in sys.argv[1:] or RUNS:
         with tempfile.TemporaryDirectory() as tmp:
             rows = run(family, Path(tmp) / "run")
-        record = {"torch": torch.__version__, "args": list(RUNS[family]), "rows": rows}
+        record = {"environment": environment(), "args": list(RUNS[family]), "rows": rows}
         (DATA / f"{family}.json").write_text(json.dumps(record, indent=1) + "\n")
         print(f"{family}: {len(rows)} rows")
 
