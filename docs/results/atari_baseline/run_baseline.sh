@@ -18,15 +18,21 @@ for commit in "${COMMITS[@]}"; do
   # those commits found their presets as pome_cli/presets only when installed
   [ -e "$OUT/wt_$commit/pome_cli/presets" ] || ln -s ../presets "$OUT/wt_$commit/pome_cli/presets"
 done
+# -P (PYTHONSAFEPATH): no current directory ahead of PYTHONPATH, so that each run imports its
+# worktree's pome_cli, not the checkout's it is started from
+for commit in "${COMMITS[@]}"; do
+  where=$(PYTHONPATH="$OUT/wt_$commit" python -P -c "import pome_cli; print(pome_cli.__file__)")
+  case "$where" in "$ROOT/$OUT/wt_$commit/"*) ;; *) echo "wt_$commit imports $where" >&2; exit 1;; esac
+done
 run() {  # run COMMIT SEED
   local dir="$OUT/runs/$1/atari-ppo/Breakout/seed$2"
   # committed already (a new machine has only what is committed), or finished here
   if [ -f "docs/results/atari_baseline/runs/$1/atari-ppo/Breakout/seed$2/episodes.csv" ]; then return; fi
   if [ -f "$dir/checkpoints/final.pt" ]; then return; fi
   if [ -f "$dir/checkpoints/latest.pt" ]; then
-    PYTHONPATH="$OUT/wt_$1" python -m pome_cli run --resume "$dir"
+    PYTHONPATH="$OUT/wt_$1" python -P -m pome_cli run --resume "$dir"
   else
-    PYTHONPATH="$OUT/wt_$1" python -m pome_cli run --preset atari-ppo --env Breakout \
+    PYTHONPATH="$OUT/wt_$1" python -P -m pome_cli run --preset atari-ppo --env Breakout \
       --total-timesteps 300000 --seed "$2" --run-dir "$dir" torch_threads=1
   fi
 }
