@@ -25,12 +25,17 @@ mkdir -p "$OUT"
 # at that commit the presets are pome_cli.presets only in an installed wheel
 [ -e "$WT/pome_cli/presets" ] || ln -s ../presets "$WT/pome_cli/presets"
 export PYTHONPATH="$PWD/$WT"
+# No current directory ahead of PYTHONPATH (python -P) in this script's Python processes and
+# in the runs the sweep starts: every one imports the worktree's pome_cli, not the checkout's.
+export PYTHONSAFEPATH=1
+where=$(python -c "import pome_cli, presets; print(pome_cli.__file__, presets.__file__)")
+case "$where" in "$PWD/$WT/pome_cli/"*" $PWD/$WT/"*) ;; *) echo "the study imports $where" >&2; exit 1;; esac
 
 MINATAR=MinAtar/Asterix-v1,MinAtar/Breakout-v1,MinAtar/Freeway-v1,MinAtar/Seaquest-v1,MinAtar/SpaceInvaders-v1
 FALLS=Hopper-v4,Walker2d-v4
 CLEAN="$PWD/$HERE/variants/mujoco-pome-clean-critic.yaml"
 # domain  sweep-name           variant         envs   runs
-GROUPS=(
+STUDY_GROUPS=(
   "minatar minatar-decay        minatar-decay   $MINATAR        25"
   "mujoco  mujoco-ppo-falls     mujoco-ppo      $FALLS          10"
   "mujoco  mujoco-decay-falls   mujoco-decay    $FALLS          10"
@@ -38,7 +43,7 @@ GROUPS=(
   "mujoco  mujoco-clean-critic  $CLEAN          $FALLS          10"
   "mujoco  mujoco-halfcheetah   mujoco-ppo,mujoco-pome,mujoco-decay HalfCheetah-v4 15"
 )
-for group in "${GROUPS[@]}"; do
+for group in "${STUDY_GROUPS[@]}"; do
   read -r domain name variant envs runs <<< "$group"
   into="$HERE/runs/$domain"
   committed=0
@@ -47,11 +52,16 @@ for group in "${GROUPS[@]}"; do
     for env in ${envs//,/ }; do
       dir=${env//\//-}                           # MinAtar/Asterix-v1 -> MinAtar-Asterix
       [[ $dir == MinAtar-* ]] && dir=${dir%-v*}
-      committed=$((committed + $(find "$into/$preset/$dir" -name episodes.csv 2>/dev/null | wc -l)))
+      [ -d "$into/$preset/$dir" ] || continue
+      committed=$((committed + $(find "$into/$preset/$dir" -name episodes.csv | wc -l)))
     done
   done
   if [ "$committed" -ge "$runs" ]; then echo "$name: all $runs runs committed"; continue; fi
   python -m pome_cli sweep --presets "$variant" --envs "$envs" --seeds 1,2,3,4,5 \
     --out "$OUT/$name" --cpus-per-run 1 --max-concurrent 2
+  # the study's commit writes no model_fit key in config.yaml; a later commit does
+  if grep -rlq --include=config.yaml "^model_fit:" "$OUT/$name"; then
+    echo "$name: a run's config.yaml has model_fit: not the study's commit" >&2; exit 1
+  fi
   python "$HERE/../collect_finished_runs.py" "$OUT/$name" --into "$into" --keep-committed
 done
