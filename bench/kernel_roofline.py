@@ -161,8 +161,9 @@ def record_iteration(preset: str, env: str, threads: int, overrides: list[str]) 
     from pome_cli.runs import config as config_mod
     from pome_cli.runs.run_logger import RunLogger
 
-    cfg = config_mod.resolve(
-        preset, overrides, {"env.id": env, "device": "cpu", "torch_threads": threads}
+    cfg = config_mod.resolve(  # the model's fit inline: the phases one after the other
+        preset, overrides, {"env.id": env, "device": "cpu", "torch_threads": threads,
+                            "model_fit": "inline"}
     )
     torch.manual_seed(cfg.seed)
     trainer = PPOTrainer(cfg)

@@ -238,7 +238,9 @@ def profile_one(preset: str, env: str, args: argparse.Namespace) -> dict[str, An
     from pome_cli.runs.run_logger import RunLogger
 
     overrides = list(args.override) + (SMOKE_OVERRIDES if args.smoke else [])
-    options: dict[str, Any] = {"env.id": env, "device": "cpu", "torch_threads": args.threads}
+    # The model's fit inline: each phase on this thread's timeline, one after the other.
+    options: dict[str, Any] = {"env.id": env, "device": "cpu", "torch_threads": args.threads,
+                               "model_fit": "inline"}
     if args.precision is not None:
         options["precision"] = args.precision
     cfg = config_mod.resolve(preset, overrides, options)

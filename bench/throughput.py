@@ -76,6 +76,8 @@ def summarise(name: str, results: list[dict[str, Any]]) -> dict[str, Any]:
     out["cuda_peak_mb"] = max(cuda) if cuda else None
     if ok and "phases" in ok[0]:
         out["phases"] = {p: _median([r["phases"][p] for r in ok]) for p in PHASES}
+        out["wall_s_per_iteration"] = _median([r["wall_s_per_iteration"] for r in ok])
+        out["model_fit"] = ok[0].get("model_fit")
     rooflines = [r["roofline"] for r in ok if "roofline" in r]
     if rooflines:
         out["roofline"] = rooflines[0]
@@ -99,7 +101,8 @@ def _preset_threads(preset: str, env: str, overrides: list[str]) -> int:
 def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     presets = SUITES[suite]
     if args.presets:
-        chosen = [p for p in presets if p in args.presets.split(",")]
+        # PRESET or PRESET+KEY=VALUE+...: a preset with overrides of its own, in the order given
+        chosen = [t for t in args.presets.split(",") if t.split("+")[0] in presets]
         presets = tuple(chosen) or presets
     env = args.env if (suite == "atari" and args.env) else SUITE_ENVS[suite]
     if suite == "minatar" and args.minatar_env:
@@ -114,21 +117,25 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     for rep in range(args.repeats):
         for name in names:
             if name == "raw-env":
-                payload = {"preset": presets[0], "env": env, "overrides": overrides,
+                payload = {"preset": presets[0].split("+")[0], "env": env,
+                           "overrides": overrides,
                            "steps": 2048 if args.smoke else args.raw_steps}
                 res = run_worker("raw_env", payload, args.timeout)
             elif name == "sb3-ppo":
                 payload = {"env": env, "iterations": iterations, "warmup": warmup,
                            "device": args.device}
                 if suite == "mujoco":
-                    payload["threads"] = _preset_threads(presets[0], env, overrides)
+                    payload["threads"] = _preset_threads(presets[0].split("+")[0], env,
+                                                         overrides)
                     payload["num_steps"] = 64 if args.smoke else 2048
                     res = run_worker("sb3_mujoco", payload, args.timeout)
                 else:
                     res = run_worker("sb3", payload, args.timeout)
             else:
-                payload = {"preset": name, "env": env, "iterations": iterations,
-                           "warmup": warmup, "device": args.device, "overrides": overrides,
+                preset, *own = name.split("+")
+                payload = {"preset": preset, "env": env, "iterations": iterations,
+                           "warmup": warmup, "device": args.device,
+                           "overrides": [*overrides, *own],
                            "roofline": args.roofline and rep == 0,
                            # A 2048³ bf16 product takes minutes without native bf16.
                            "peak_size": 256 if args.smoke else 2048}
@@ -172,14 +179,17 @@ def markdown(report: dict[str, Any]) -> str:
                   f"iterations after {suite['warmup']} warm-up, "
                   f"{report['repeats']} repeats alternated)", "",
                   "| run | SPS median | min–max | env s/it | policy s/it | advantages s/it "
-                  "| model train s/it | PPO update s/it | peak RSS MB |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "| model train s/it | PPO update s/it | fit wait s/it | wall s/it "
+                  "| peak RSS MB |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for name, row in suite["rows"].items():
             ph = row.get("phases") or {}
             cells = [f"{ph[p]:.3f}" if p in ph else "—" for p in PHASES]
+            wall = row.get("wall_s_per_iteration")
+            cells.append(f"{wall:.3f}" if wall is not None else "—")
             if not row["repeats"]:
                 lines.append(f"| {name} | — | {'; '.join(map(str, row['errors']))} |"
-                             + " |" * 7)
+                             + " |" * 9)
                 continue
             lines.append(f"| {name} | {row['sps_median']:,.0f} | {row['sps_min']:,.0f}–"
                          f"{row['sps_max']:,.0f} | " + " | ".join(cells)
@@ -213,8 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--raw-steps", type=int, default=20_000, help="raw-env agent steps")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--presets", default=None,
-                        help="comma-separated subset of each suite's presets (the first is the "
-                             "baseline of the ratios)")
+                        help="comma-separated subset of each suite's presets, in the order "
+                             "given (the first is the baseline of the ratios); PRESET+KEY=VALUE"
+                             "+... runs a preset with overrides of its own, e.g. "
+                             "minatar-pome+model_fit=inline")
     parser.add_argument("--no-sb3", dest="sb3", action="store_false", help="skip the SB3 peer")
     parser.add_argument("--no-roofline", dest="roofline", action="store_false",
                         help="skip counting each phase's multiply-adds and timing its kernels "

@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Any
 
 PHASES = ("time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
-          "time/update_s")
+          "time/update_s", "time/model_fit_wait_s")
 """Per-iteration phases: env stepping, rollout policy forward, the wrapper's advantage
-computation (value passes over real and predicted states, the math), dynamics-model training,
-the PPO update."""
+computation (value passes over real and predicted states, the math), dynamics-model training
+(with ``model_fit=background`` on its own thread, beside the update and the next rollout), the
+PPO update, and the wait of a rollout's end for the previous rollout's fit (background)."""
 
 def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -76,6 +77,8 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
         logger.close()
     phases = {p: statistics.median(r[p] for r in rows) for p in PHASES}
     out = {"sps": steps / elapsed, "steps": steps, "seconds": elapsed,
+           "wall_s_per_iteration": elapsed / max(1, len(rows)),
+           "model_fit": trainer.model_fit,
            "phases": phases, "peak_rss_mb": _peak_rss_mb(), "cuda_peak_mb": _cuda_peak_mb(),
            "threads": __import__("torch").get_num_threads()}
     if roofline and "rollout" in last:

@@ -17,3 +17,10 @@ paper preset."""
 FRAME_PREDICTIONS = ("newest", "all")
 """What a frame-stack model predicts: the newest frame (the three known ones are copied), or
 all frames of the next stack."""
+
+MODEL_FITS = ("inline", "background")
+"""When the wrapper fits its dynamics model to a rollout: ``"inline"``, in the step that ends
+the rollout, before it returns; or ``"background"``, on a thread of its own, while the learner
+updates its policy and collects the next rollout, joined before the model is next used (the
+next rollout's bonuses, a checkpoint, a changed setting read back). Both fit the same model to
+the same data in the same order: the same numbers."""

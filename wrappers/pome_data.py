@@ -76,6 +76,13 @@ class Rollout:
     next_values: torch.Tensor | None = None
     forced: torch.Tensor | None = None
 
+    def clone(self) -> Rollout:
+        """A copy whose tensors share no memory with this rollout's."""
+        return Rollout(**{
+            f.name: None if getattr(self, f.name) is None else getattr(self, f.name).clone()
+            for f in fields(self)
+        })
+
     @property
     def decisions(self) -> torch.Tensor:
         """``(k, n)`` bool: the agent's decisions, ``valid`` and not ``forced``."""

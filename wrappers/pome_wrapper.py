@@ -150,6 +150,15 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         model_objective: one of :data:`~wrappers.choices.MODEL_OBJECTIVES`: ``"paper"``, or
             ``"reward_driven"`` (``c_T·(L_T/cells + L_r)``, and the default model's reward
             head passing its gradient to the hidden layer), an ablation, not the paper's.
+        model_fit: one of :data:`~wrappers.choices.MODEL_FITS`: ``"inline"`` fits the model
+            in the step that ends a rollout; ``"background"`` on a thread of its own
+            (:mod:`wrappers.background_fit`), joined at the next rollout's end (its bonuses
+            need the fitted model), by :meth:`state_dict`, by :meth:`close` or by
+            :meth:`wait_model_fit`: the same numbers, the fit hidden behind the learner's
+            update and next rollout where a CPU core is free. Until it is joined, the
+            rollout's ``info`` holds NaN as ``model_train_loss`` and ``model_train_time_s``;
+            the join writes them into that same dict. Read the model from outside only after
+            :meth:`wait_model_fit`.
 
     Raises:
         ValueError: an argument is out of range, the target is unknown, the autoreset mode is
@@ -183,6 +192,7 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         model_compile_mode: str = "none",
         clip_bonus: bool = True,
         model_objective: str = "paper",
+        model_fit: str = "inline",
     ) -> None:
         super().__init__(env)
         self.value_fn = check_callable("value_fn", value_fn)
@@ -199,9 +209,10 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         self._init_settings(
             alpha=alpha, model_epochs=model_epochs, model_minibatches=model_minibatches,
             model_loss_coef=model_loss_coef, model_max_grad_norm=model_max_grad_norm,
-            autocast_dtype=autocast_dtype,
+            autocast_dtype=autocast_dtype, model_fit=model_fit,
         )
         self.last_step_wrapper_time_s = 0.0
+        self.last_fit_wait_s = 0.0
 
         mode = env.metadata.get("autoreset_mode", autoreset_mode)
         if mode is None:
@@ -372,8 +383,14 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         return self._recorder.rollout(dev, values=values, final_values=final_values)
 
     def _finish_rollout(self) -> dict[str, Any]:
-        """Record → :class:`Rollout` → :func:`compute_pome` → model update → the info dict."""
+        """Record → :class:`Rollout` → :func:`compute_pome` → model update → the info dict.
+
+        ``model_fit="background"``: the previous rollout's fit is joined first (the bonuses
+        need the model it left), and this rollout's fit is started on its thread."""
+        joined = time.perf_counter()
+        self.wait_model_fit()
         started = time.perf_counter()
+        self.last_fit_wait_s = started - joined
         rollout = self._rollout()
         result = compute_pome(
             rollout,
@@ -388,6 +405,11 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             obs_scale=self._obs_scale,
             clip_bonus=self.clip_bonus,
         )
+        if self.model_fit == "background":
+            info = result.as_info()
+            info["advantage_time_s"] = time.perf_counter() - started
+            self._train_model_in_background(rollout, info)
+            return info
         train_started = time.perf_counter()
         result.model_train_loss = self._train_model(rollout)
         train_time = time.perf_counter() - train_started
@@ -395,3 +417,10 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         info = result.as_info()
         info["advantage_time_s"] = time.perf_counter() - started - train_time
         return info
+
+    def close(self, **kwargs: Any) -> None:
+        """Joins the model's fit in flight, stops its thread and closes the envs."""
+        try:
+            self.close_model_fit()
+        finally:
+            super().close(**kwargs)

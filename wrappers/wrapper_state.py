@@ -15,10 +15,13 @@ from typing import Any
 import torch
 from torch import nn
 
+from wrappers.background_fit import BackgroundFit, ModelFit
+from wrappers.choices import MODEL_FITS
 from wrappers.model_trainer import DynamicsModelTrainer, shuffle_generator
 from wrappers.pome_data import Rollout
 from wrappers.validation import (
     check_autocast_dtype,
+    check_choice,
     check_int,
     check_module,
     check_non_negative,
@@ -43,19 +46,24 @@ class _TrainerSetting:
             return self
         trainer = obj.__dict__.get("trainer")
         if trainer is not None:
-            return getattr(trainer, self.trainer_attr)
+            return obj._trainer_setting(self.trainer_attr)
         return obj.__dict__[self.private]
 
     def __set__(self, obj: Any, value: Any) -> None:
         value = self.check(value)
         obj.__dict__[self.private] = value
-        trainer = obj.__dict__.get("trainer")
-        if trainer is not None:
-            setattr(trainer, self.trainer_attr, value)
+        if obj.__dict__.get("trainer") is not None:
+            obj._set_trainer_setting(self.trainer_attr, value)
 
 
 class WrapperState:
     """The dynamics model, its trainer and the settings a learner may change between rollouts.
+
+    With ``model_fit="background"`` the model's fit on a rollout runs on a thread of its own
+    (:class:`~wrappers.background_fit.BackgroundFit`) until it is joined: a trainer setting
+    changed meanwhile is kept and handed to the trainer after the fit (it applies to the next
+    fit, as it would in sequence), and :meth:`state_dict` and :meth:`load_state_dict` join the
+    fit first.
 
     Attributes:
         dynamics_model: the model (``None`` for ``target="model_free"``).
@@ -70,10 +78,14 @@ class WrapperState:
     def _init_settings(
         self, *, alpha: float, model_epochs: int, model_minibatches: int,
         model_loss_coef: float, model_max_grad_norm: float | None,
-        autocast_dtype: torch.dtype | None,
+        autocast_dtype: torch.dtype | None, model_fit: str = "inline",
     ) -> None:
         """Checks and keeps the settings (before the trainer exists)."""
         self.trainer = None
+        self.model_fit = check_choice("model_fit", model_fit, MODEL_FITS)
+        self._fits = BackgroundFit()
+        self._pending_settings: dict[str, Any] = {}
+        """Trainer settings changed while a fit was in flight: ``attribute → value``."""
         self.model_epochs = model_epochs
         self.model_minibatches = model_minibatches
         self.model_loss_coef = model_loss_coef
@@ -114,6 +126,44 @@ class WrapperState:
             return float("nan")
         return self.trainer.fit(rollout)
 
+    def _train_model_in_background(self, rollout: Rollout, info: dict[str, Any]) -> None:
+        """Starts the update of :meth:`_train_model` on a copy of the rollout, on the fit's
+        thread; ``info`` gets its ``model_train_loss`` and ``model_train_time_s`` when it is
+        joined (NaN until then)."""
+        info["model_train_loss"] = info["model_train_time_s"] = float("nan")
+        if self.trainer is None:
+            return
+        copy = rollout.clone()
+        self._fits.submit(lambda: self._train_model(copy), info)
+
+    def wait_model_fit(self) -> ModelFit | None:
+        """Waits for the model's fit in flight (``model_fit="background"``), fills its
+        rollout's ``info`` with its loss and seconds and returns them; ``None`` when no fit is
+        in flight. Call it before reading the model or its optimizer from outside."""
+        result = self._fits.join()
+        for attr, value in self._pending_settings.items():
+            setattr(self.trainer, attr, value)
+        self._pending_settings.clear()
+        return result
+
+    def _trainer_setting(self, attr: str) -> Any:
+        """A trainer setting as set last (a pending one, while a fit is in flight)."""
+        if attr in self._pending_settings:
+            return self._pending_settings[attr]
+        return getattr(self.trainer, attr)
+
+    def _set_trainer_setting(self, attr: str, value: Any) -> None:
+        """Sets a trainer setting now, or after the fit in flight."""
+        if self._fits.in_flight:
+            self._pending_settings[attr] = value
+        else:
+            setattr(self.trainer, attr, value)
+
+    def close_model_fit(self) -> None:
+        """Joins the fit in flight and stops its thread."""
+        self.wait_model_fit()
+        self._fits.close()
+
     # ------------------------------------------------------------------ settings
     @property
     def alpha(self) -> float:
@@ -144,22 +194,25 @@ class WrapperState:
     @property
     def model_lr(self) -> float:
         """The dynamics model's learning rate; setting it updates the trainer's optimizer."""
-        return self.trainer.lr if self.trainer is not None else self._model_lr
+        return self._trainer_setting("lr") if self.trainer is not None else self._model_lr
 
     @model_lr.setter
     def model_lr(self, value: float) -> None:
         self._model_lr = float(value)
         if self.trainer is not None:
-            self.trainer.lr = self._model_lr
+            self._set_trainer_setting("lr", self._model_lr)
 
     @property
     def model_optimizer(self) -> torch.optim.Optimizer | None:
-        """The dynamics model's optimizer (the trainer's); ``None`` without trainable model."""
+        """The dynamics model's optimizer (the trainer's); ``None`` without trainable model.
+        While a fit is in flight it is being stepped: :meth:`wait_model_fit` first."""
         return self.trainer.optimizer if self.trainer is not None else None
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
-        """The dynamics model, its optimizer, ``α``, the model lr and the shuffling RNG."""
+        """The dynamics model, its optimizer, ``α``, the model lr and the shuffling RNG (after
+        the fit in flight)."""
+        self.wait_model_fit()
         return {
             "dynamics_model": None
             if self.dynamics_model is None
@@ -173,7 +226,8 @@ class WrapperState:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restores what :meth:`state_dict` saved."""
+        """Restores what :meth:`state_dict` saved (after the fit in flight)."""
+        self.wait_model_fit()
         if self.dynamics_model is not None and state.get("dynamics_model") is not None:
             self.dynamics_model.load_state_dict(state["dynamics_model"])
         if self.model_optimizer is not None and state.get("model_optimizer") is not None:

@@ -52,6 +52,8 @@ def _start(cfg: Config, preset: str, *, run_dir: Path | None, dry_run: bool) -> 
             print(config_mod.to_yaml(cfg), end="")
             print(config_mod.derived_line(cfg), end="")
             print(trainer.summary())
+            for notice in trainer.notices:
+                print(notice, file=sys.stderr)
             note = config_mod.rounding_note(cfg)
             if note is not None:
                 print(note, file=sys.stderr)
@@ -198,6 +200,8 @@ def _train(trainer: PPOTrainer, path: Path, *, run_name: str, resume_step: int |
     total = cfg.planned_timesteps
     try:
         print(trainer.summary(), file=sys.stderr)
+        for notice in trainer.notices:
+            print(notice, file=sys.stderr)
         with TrainingProgress(total, trainer.global_step, title=trainer.spec.display) as bar:
             result = trainer.train(path, logger, stop=stop, on_iteration=bar.update,
                                    recent_scores=logger.recent_scores())

@@ -48,6 +48,7 @@ class EnvStack:
         seed: the wrapper's seed (its model's initial weights and minibatches).
         autocast_dtype: bf16, or ``None`` (float32).
         model_compile_mode: ``torch.compile`` mode of the dynamics model's training loss.
+        model_fit: the wrapper's ``model_fit``: ``"inline"`` or ``"background"``.
 
     Raises:
         ValueError: the normalisation or the wrapper cannot handle the envs' spaces.
@@ -63,6 +64,7 @@ class EnvStack:
         seed: int,
         autocast_dtype: torch.dtype | None,
         model_compile_mode: str,
+        model_fit: str = "inline",
     ) -> None:
         self.raw = raw
         self.normalization: RolloutNormalization | None = None
@@ -98,6 +100,7 @@ class EnvStack:
             seed=seed,
             autocast_dtype=autocast_dtype,
             model_compile_mode=model_compile_mode,
+            model_fit=model_fit,
         )
         """The POME wrapper: what a rollout steps."""
         model = self.pome.dynamics_model

@@ -88,10 +88,15 @@ def load_trainer_state(trainer: PPOTrainer, state: dict[str, Any]) -> None:
         trainer.minibatch_generator.set_state(rng["minibatch"])
 
 
+def saves_now(trainer: PPOTrainer) -> bool:
+    """Whether :func:`save_on_cadence` saves at the trainer's current iteration."""
+    every, last = trainer.cfg.checkpoint_every, trainer.cfg.num_iterations
+    return trainer.iteration % every == 0 and trainer.iteration < last
+
+
 def save_on_cadence(trainer: PPOTrainer, layout: RunLayout) -> None:
     """``latest.pt`` every ``checkpoint_every`` iterations (the last one: :func:`finish`)."""
-    every, last = trainer.cfg.checkpoint_every, trainer.cfg.num_iterations
-    if trainer.iteration % every == 0 and trainer.iteration < last:
+    if saves_now(trainer):
         save_checkpoint(layout.latest, trainer_state(trainer))
 
 

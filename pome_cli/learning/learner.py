@@ -14,6 +14,14 @@ Each iteration of :meth:`PPOTrainer.train` is the paper's Algorithm 1:
 4. the PPO update of the actor-critic (:class:`~pome_cli.learning.ppo_update.PPOUpdate`);
 5. the iteration's metrics, and a checkpoint every ``checkpoint_every`` iterations.
 
+``model_fit`` (:func:`~pome_cli.runs.runtime.resolve_model_fit`) ``background``: the wrapper
+fits its model on a thread of its own from the end of step 2 on, beside the update and the
+next rollout, and joins it where the next rollout's bonuses need the model. An iteration's
+metrics row (which holds the fit's loss) is then written once the fit is joined, at the end of
+the next rollout; on a checkpoint's iteration, the last one and a stop, the fit is joined
+after the update and the row written at once, so that a checkpoint never runs ahead of
+``metrics.csv``. The numbers are the inline path's.
+
 Building a :class:`PPOTrainer` changes no process-wide setting: the entry points set threads
 and signal handlers through :mod:`pome_cli.runs.runtime`; every seed comes from
 :class:`pome_cli.runs.seeds.SeedPlan`.
@@ -30,6 +38,7 @@ training loss, with ``default``).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -53,7 +62,14 @@ from pome_cli.runs.errors import UserError
 from pome_cli.runs.layout import RunLayout
 from pome_cli.runs.metrics import IterationMetrics
 from pome_cli.runs.run_logger import RunLogger
-from pome_cli.runs.runtime import StopFlag, resolve_compile, resolve_device, resolve_precision
+from pome_cli.runs.runtime import (
+    StopFlag,
+    cpu_cores,
+    resolve_compile,
+    resolve_device,
+    resolve_model_fit,
+    resolve_precision,
+)
 from pome_cli.runs.seeds import SeedPlan
 from wrappers import PomeResult
 
@@ -71,6 +87,15 @@ class PPOTrainer:
         self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
         self.seeds = SeedPlan(cfg.seed)
         raw_envs, self.spec = make_envs(cfg.env)
+        self.notices: list[str] = []
+        """One-line notices for the user (a setting that does not apply here)."""
+        self.model_fit = "inline"
+        if cfg.pome.target != "model_free":  # else there is no model to fit
+            self.model_fit, notice = resolve_model_fit(
+                cfg.model_fit, self.device, threads=torch.get_num_threads(),
+                cores=cpu_cores(), conv_model=len(raw_envs.single_observation_space.shape) == 3,
+            )
+            self.notices += [] if notice is None else [notice]
         self.obs_space = raw_envs.single_observation_space
         """One env's observations as the raw envs give them (the rollout buffer's dtype)."""
         self.action_space = raw_envs.single_action_space
@@ -90,6 +115,7 @@ class PPOTrainer:
                 autocast_dtype=self.autocast_dtype,
                 # Inductor without CUDA graphs: the model's losses are kept across minibatches.
                 model_compile_mode="none" if self.compile_mode == "none" else "default",
+                model_fit=self.model_fit,
             )
         except ValueError as exc:
             raw_envs.close()
@@ -161,6 +187,7 @@ class PPOTrainer:
             + f" | target {self.cfg.pome.target} | device {self.device} {self.precision}"
             + ("" if self.compile_mode == "none" else f" | compile {self.compile_mode}")
             + ("" if self.host_policy is None else " | rollout policy in NumPy")
+            + (" | model fit in background" if self.model_fit == "background" else "")
         )
 
     def _actions_text(self) -> str:
@@ -216,6 +243,13 @@ class PPOTrainer:
             last_iteration = min(last_iteration, self.iteration + max_iterations)
         next_obs = self.envs.start(self.seeds.env_reset_seed(self.iteration))
 
+        def log(metrics: IterationMetrics) -> None:
+            logger.log_iteration(metrics)
+            if on_iteration is not None:
+                on_iteration(metrics)
+
+        pending: tuple[IterationMetrics, dict[str, Any]] | None = None
+        """The last iteration's row and its rollout's info while its model fit runs."""
         for iteration in range(self.iteration + 1, last_iteration + 1):
             rng_at_start = checkpointing.rng_state(self)
             self._apply_schedules(iteration)
@@ -224,7 +258,12 @@ class PPOTrainer:
             with timer.phase("rollout"):
                 collected = self._collect_rollout(next_obs, buffers, episodes, timer, stop)
             if collected is None:  # stopped during the rollout: it is dropped
+                if pending is not None:
+                    log(self._with_model_fit(*pending, join=True))
                 return checkpointing.interrupt(self, layout, rng_at_start)
+            if pending is not None:  # the rollout's end joined that fit
+                log(self._with_model_fit(*pending, join=False))
+                pending = None
             next_obs, last_info = collected
             next_obs = self.envs.end_rollout(next_obs)
             self.global_step += self.cfg.batch_size
@@ -234,11 +273,16 @@ class PPOTrainer:
                 losses = self.ppo_update(buffers, pome_info, clip_coef)
             self.iteration = iteration
             metrics = self._metrics(pome_info, losses, episodes, timer, step_rate)
-            logger.log_iteration(metrics)
-            if on_iteration is not None:
-                on_iteration(metrics)
+            if self.model_fit == "background" and not (
+                stop or iteration == last_iteration or checkpointing.saves_now(self)
+            ):
+                pending = (metrics, pome_info)
+            else:
+                log(self._with_model_fit(metrics, pome_info, join=True))
             checkpointing.save_on_cadence(self, layout)
             if stop:
+                if pending is not None:  # the stop came after the row was held back
+                    log(self._with_model_fit(*pending, join=True))
                 return checkpointing.interrupt(self, layout, None)
         return checkpointing.finish(self, layout)
 
@@ -349,6 +393,21 @@ class PPOTrainer:
         return actions, values
 
     # ------------------------------------------------------------------------ metrics
+    def _with_model_fit(
+        self, metrics: IterationMetrics, pome_info: dict[str, Any], *, join: bool
+    ) -> IterationMetrics:
+        """``metrics`` with its rollout's model-fit loss and seconds, as the wrapper wrote
+        them into ``pome_info`` (``join``: after joining the fit in flight, that rollout's)."""
+        if self.model_fit != "background":
+            return metrics
+        if join:
+            self.envs.pome.wait_model_fit()
+        return dataclasses.replace(
+            metrics,
+            model_train_loss=float(pome_info["model_train_loss"]),
+            model_train_s=float(pome_info["model_train_time_s"]),
+        )
+
     def _metrics(
         self,
         pome_info: dict[str, Any],
@@ -379,6 +438,7 @@ class PPOTrainer:
             advantages_s=pome_info["advantage_time_s"],
             model_train_s=pome_info["model_train_time_s"],
             update_s=timer.seconds("update"),
+            model_fit_wait_s=self.envs.pome.last_fit_wait_s,
             recent_score=episodes.recent_mean_score,
         )
 

@@ -73,6 +73,10 @@ class IterationMetrics(Mapping[str, float]):
     """``mean |r̂ − r|``: the reward part of ε."""
     value_discrepancy: float = _metric("pome/value_discrepancy")
     """``mean γ|V(T̂) − V(s')|``: the value part of ε."""
+    model_fit_wait_s: float = _metric("time/model_fit_wait_s")
+    """``model_fit=background``: how long this rollout's end waited for the previous
+    rollout's model fit (0 inline); ``time/model_train_s`` is then the fit's own time on its
+    thread, beside the update and this rollout."""
     recent_score: float = _metric("recent_score", csv=False)
     """Mean raw score of the last 100 games (progress display, TensorBoard, W&B)."""
 

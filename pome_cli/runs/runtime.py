@@ -28,6 +28,7 @@ __all__ = [
     "can_compile",
     "cpu_cores",
     "native_bf16",
+    "resolve_model_fit",
     "resolve_compile",
     "resolve_device",
     "resolve_precision",
@@ -91,6 +92,47 @@ def cpu_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
         return max(1, os.cpu_count() or 1)
+
+
+def resolve_model_fit(
+    mode: str, device: torch.device, *, threads: int, cores: int, conv_model: bool
+) -> tuple[str, str | None]:
+    """``model_fit`` for this process: ``"inline"`` or ``"background"``, and a one-line notice
+    when a ``background`` asked for would not pay here and the fit runs inline instead.
+
+    On a CPU the fit on its own thread pays only with a core beside torch's ``threads`` (with
+    none it slows the update it runs beside) and for a convolutional model (``conv_model``:
+    the grid and frame models, whose kernels release Python's GIL for most of the fit; an MLP
+    model's fit is bound by per-operator overhead, which holds the GIL, so the two threads take
+    turns). Measured on 2 cores (docs/performance.md): MinAtar 0.54 → 0.74 × PPO; MuJoCo 0.77
+    → 0.65 ×; CartPole 0.74 → 0.76 ×; Atari with 2 threads 0.73 → 0.70 ×. ``auto`` is
+    ``background`` where both hold, else ``inline``. ``background`` where they do not, or on a
+    device other than the CPU and CUDA, runs inline with the notice; on CUDA it is kept (the
+    fit's kernels queue beside the learner's; not measured on a GPU yet).
+    """
+    if mode == "inline":
+        return "inline", None
+    if device.type == "cpu":
+        problem = None
+        if cores <= threads:
+            problem = (f"needs a CPU core beside torch's {threads} thread"
+                       f"{'s' if threads != 1 else ''}, and this process may use {cores}")
+        elif not conv_model:
+            problem = ("does not pay for an MLP dynamics model (its fit is bound by "
+                       "per-operator overhead, which holds Python's GIL)")
+        if problem is None:
+            return "background", None
+        if mode == "auto":
+            return "inline", None
+        return "inline", f"model_fit=background {problem}: the dynamics model trains inline"
+    if mode == "auto":
+        return "inline", None
+    if device.type != "cuda":
+        return "inline", (
+            f"model_fit=background runs on the CPU or CUDA, not {device.type}: the dynamics "
+            "model trains inline"
+        )
+    return "background", None
 
 
 def native_bf16(device: torch.device, cpu_flags: str | None = None) -> bool:

@@ -15,7 +15,20 @@ from pome_cli.runs import config as config_mod
 from tests.helpers import ROOT, generous
 
 PHASES = {"time/env_s", "time/policy_s", "time/advantages_s", "time/model_train_s",
-          "time/update_s"}
+          "time/update_s", "time/model_fit_wait_s"}
+
+
+def test_throughput_runs_a_preset_with_overrides_of_its_own(tmp_path: Path):
+    out = tmp_path / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
+         "minatar", "--presets", "minatar-pome+model_fit=inline,minatar-ppo", "--no-roofline",
+         "--json", str(out)], capture_output=True, text=True, timeout=generous(600))
+    assert proc.returncode == 0, proc.stderr
+    suite = json.loads(out.read_text())["suites"][0]
+    assert list(suite["rows"]) == ["raw-env", "minatar-pome+model_fit=inline", "minatar-ppo"]
+    assert suite["rows"]["minatar-pome+model_fit=inline"]["model_fit"] == "inline"
+    assert "minatar-ppo/minatar-pome+model_fit=inline" in suite["paired_ratios"]
 
 
 def test_throughput_smoke(tmp_path: Path):

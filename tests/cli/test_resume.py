@@ -21,7 +21,7 @@ SMALL = ["--preset", "cartpole-pome", "--total-timesteps", "3200", "env.num_envs
          "ppo.num_steps=16", "pome.alpha_schedule=linear", "checkpoint_every=10"]
 SCHEDULE = ("global_step", "iteration", "charts/learning_rate", "pome/alpha")
 VOLATILE = ("charts/SPS", "time/rollout_s", "time/env_s", "time/policy_s",
-            "time/advantages_s", "time/model_train_s", "time/update_s")
+            "time/advantages_s", "time/model_train_s", "time/update_s", "time/model_fit_wait_s")
 
 
 def rows(path: Path) -> list[dict[str, str]]:

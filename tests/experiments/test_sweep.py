@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from pome_cli.experiments.sweep.jobs import thread_overrides
 from pome_cli.experiments.sweep.lock import LOCK_FILE, is_locked
 from pome_cli.experiments.sweep.outcome import classify_exit
 from pome_cli.experiments.sweep.plan import Plan, split_list
@@ -409,3 +410,9 @@ def test_addresses_and_durations():
     assert [duration(s) for s in (5, 125, 7300, 200000)] == ["5s", "2m 05s", "2h 01m",
                                                               "2d 07h"]
     assert duration(float("nan")) == "—"
+
+
+def test_a_runs_cpus_are_its_torch_threads_and_its_model_fits_inline() -> None:
+    assert thread_overrides(1, []) == ["torch_threads=1", "env.num_threads=1", "model_fit=inline"]
+    assert thread_overrides(2, ["model_fit=background", "torch_threads=1"]) == [
+        "env.num_threads=2"]

@@ -38,7 +38,7 @@ ITERATIONS = 10
 OVERRIDES = ["env.num_envs=2", "ppo.num_steps=16", "pome.alpha_schedule=linear"]
 OPTIONS = {"ppo.total_timesteps": 32 * ITERATIONS}
 VOLATILE = {"charts/SPS", "time/rollout_s", "time/env_s", "time/policy_s",
-            "time/advantages_s", "time/model_train_s", "time/update_s"}
+            "time/advantages_s", "time/model_train_s", "time/update_s", "time/model_fit_wait_s"}
 COMPONENTS = ("agent", "optimizer", "dynamics_model", "model_optimizer", "wrapper_generator",
               "action_generator", "minibatch_generator", "alpha", "model_lr", "iteration",
               "global_step")

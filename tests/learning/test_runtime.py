@@ -64,6 +64,8 @@ def test_pome_run_builds_its_trainer_under_the_configured_threads(
     seen: list[int] = []
 
     class Recorder:
+        notices: tuple[str, ...] = ()
+
         def __init__(self, cfg: Any, *, device: torch.device) -> None:
             seen.append(torch.get_num_threads())
 

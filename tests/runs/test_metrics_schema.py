@@ -26,6 +26,7 @@ PUBLISHED_COLUMNS = (
     "charts/forced_share",
     "pome/bonus_to_td_ratio", "pome/clip_share", "pome/reward_discrepancy",
     "pome/value_discrepancy",
+    "time/model_fit_wait_s",
 )
 """The header of metrics.csv that users' plots read: the names and their order are fixed."""
 

@@ -28,11 +28,14 @@ def run_commands(spec: RunSpec, run_dir: Path, extra: list[str], overrides: list
 
 
 def thread_overrides(cpus_per_run: float, overrides: list[str]) -> list[str]:
-    """``torch_threads`` and ``env.num_threads`` = the run's CPUs, unless overridden."""
+    """``torch_threads`` and ``env.num_threads`` = the run's CPUs, and ``model_fit=inline``
+    (its torch threads take all of its CPUs, so a fit beside them would take theirs), unless
+    overridden."""
     threads = max(1, int(cpus_per_run))
     given = {item.split("=", 1)[0].strip() for item in overrides}
-    return [f"{key}={threads}" for key in ("torch_threads", "env.num_threads")
-            if key not in given]
+    settings = {"torch_threads": str(threads), "env.num_threads": str(threads),
+                "model_fit": "inline"}
+    return [f"{key}={value}" for key, value in settings.items() if key not in given]
 
 
 def build_jobs(out: Path, specs: list[RunSpec], overrides: list[str],

@@ -30,6 +30,10 @@ COMPILE_MODES = ("none", "default", "reduce-overhead", "auto")
 """``compile``: eager, ``torch.compile`` (inductor), ``torch.compile`` with CUDA graphs, or
 inductor where it can generate code (a C++ compiler on the CPU, Triton on CUDA), else eager."""
 
+MODEL_FIT_MODES = ("auto", "inline", "background")
+"""``model_fit``: the dynamics model's fit in the step that ends a rollout, on a thread of its
+own beside the update and the next rollout, or on its own thread where a CPU core is free."""
+
 
 def choices() -> dict[str, tuple[str, ...]]:
     """The allowed values of every key that names one of a few choices (``pome.target``,
@@ -40,6 +44,7 @@ def choices() -> dict[str, tuple[str, ...]]:
         "device": DEVICES,
         "precision": PRECISIONS,
         "compile": COMPILE_MODES,
+        "model_fit": MODEL_FIT_MODES,
         "env.vectorization": VECTORIZATIONS,
         "ppo.clip_schedule": SCHEDULES,
         "pome.target": TARGETS,

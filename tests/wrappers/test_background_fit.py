@@ -1,0 +1,201 @@
+"""``model_fit="background"``: the dynamics model's fit on its own thread gives the inline
+path's numbers, hands its results over when joined, and keeps a setting changed meanwhile for
+the next fit."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from wrappers import PomeVectorWrapper
+from wrappers.background_fit import BackgroundFit
+from wrappers.pome_data import Rollout
+
+NUM_STEPS = 16
+NUM_ENVS = 4
+
+
+def _wrapper(model_fit: str, **kwargs: Any) -> PomeVectorWrapper:
+    envs = gym.make_vec("CartPole-v1", num_envs=NUM_ENVS, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP})
+    # A critic that is not constant, so that the bonus depends on the model's predictions.
+    weights = torch.tensor([0.3, -0.2, 0.5, 0.1])
+    return PomeVectorWrapper(envs, lambda obs: obs.float() @ weights, num_steps=NUM_STEPS,
+                             seed=0, model_fit=model_fit, model_lr=1e-2, **kwargs)
+
+
+def _rollouts(
+    wrapper: PomeVectorWrapper, count: int, between: Any = None
+) -> list[dict[str, Any]]:
+    rng = np.random.default_rng(0)
+    wrapper.reset(seed=0)
+    infos = []
+    for r in range(count):
+        for _ in range(NUM_STEPS):
+            _, _, _, _, info = wrapper.step(rng.integers(0, 2, NUM_ENVS))
+        infos.append(info["pome"])
+        if between is not None:
+            between(wrapper, r)
+    return infos
+
+
+def _params(wrapper: PomeVectorWrapper) -> list[torch.Tensor]:
+    assert wrapper.dynamics_model is not None
+    return [p.detach().clone() for p in wrapper.dynamics_model.parameters()]
+
+
+def test_background_fit_gives_the_inline_numbers() -> None:
+    inline, background = _wrapper("inline"), _wrapper("background")
+    try:
+        want = _rollouts(inline, 4)
+        got = _rollouts(background, 4)
+        background.wait_model_fit()
+        for a, b in zip(want, got, strict=True):
+            for key in ("advantages", "returns", "bonuses", "discrepancies"):
+                np.testing.assert_array_equal(a[key], b[key])
+            assert a["model_loss"] == b["model_loss"]
+            assert a["model_train_loss"] == b["model_train_loss"]  # filled in by the join
+            assert b["model_train_time_s"] > 0
+        for p, q in zip(_params(inline), _params(background), strict=True):
+            assert torch.equal(p, q)
+        assert inline.state_dict()["generator"].equal(background.state_dict()["generator"])
+    finally:
+        inline.close()
+        background.close()
+
+
+def test_results_arrive_in_the_same_info_when_joined() -> None:
+    wrapper = _wrapper("background")
+    try:
+        (info,) = _rollouts(wrapper, 1)
+        assert np.isnan(info["model_train_loss"]) or wrapper._fits.in_flight
+        result = wrapper.wait_model_fit()
+        assert result is not None and np.isfinite(result.loss) and result.loss > 0
+        assert info["model_train_loss"] == result.loss
+        assert info["model_train_time_s"] == result.seconds
+        assert wrapper.wait_model_fit() is None  # nothing in flight any more
+    finally:
+        wrapper.close()
+
+
+def test_a_setting_changed_during_a_fit_applies_to_the_next_one() -> None:
+    """The fit in flight keeps the learning rate it started with, as inline, where the new
+    rate is set after the fit."""
+
+    def anneal(wrapper: PomeVectorWrapper, r: int) -> None:
+        wrapper.model_lr = 1e-2 / (r + 2)
+        wrapper.model_epochs = 1 + r % 2
+        assert wrapper.model_lr == 1e-2 / (r + 2)  # read back as set, even while pending
+
+    inline, background = _wrapper("inline"), _wrapper("background")
+    try:
+        want = _rollouts(inline, 3, anneal)
+        got = _rollouts(background, 3, anneal)
+        background.wait_model_fit()
+        for a, b in zip(want, got, strict=True):
+            np.testing.assert_array_equal(a["advantages"], b["advantages"])
+            assert a["model_train_loss"] == b["model_train_loss"]
+        for p, q in zip(_params(inline), _params(background), strict=True):
+            assert torch.equal(p, q)
+        assert background.trainer is not None and background.trainer.lr == 1e-2 / 4
+    finally:
+        inline.close()
+        background.close()
+
+
+def test_the_checkpoint_holds_the_fitted_model() -> None:
+    inline, background = _wrapper("inline"), _wrapper("background")
+    try:
+        _rollouts(inline, 2)
+        _rollouts(background, 2)
+        want, got = inline.state_dict(), background.state_dict()  # joins the fit
+        assert not background._fits.in_flight
+        for name, tensor in want["dynamics_model"].items():
+            assert torch.equal(tensor, got["dynamics_model"][name]), name
+    finally:
+        inline.close()
+        background.close()
+
+
+def test_the_fit_runs_on_its_own_thread_and_close_stops_it() -> None:
+    wrapper = _wrapper("background")
+    seen: list[str] = []
+    assert wrapper.trainer is not None
+    fit = wrapper.trainer.fit
+
+    def spy(rollout: Rollout) -> float:
+        seen.append(threading.current_thread().name)
+        return fit(rollout)
+
+    wrapper.trainer.fit = spy  # type: ignore[method-assign]
+    _rollouts(wrapper, 2)
+    wrapper.close()
+    assert len(seen) == 2 and all(name.startswith("pome-fit") for name in seen)
+    assert not any(t.name.startswith("pome-fit") for t in threading.enumerate())
+
+
+def test_the_fit_reads_a_copy_of_the_rollout() -> None:
+    """The recorder refills its buffers while the fit runs: the fit must not see them."""
+    wrapper = _wrapper("background")
+    assert wrapper.trainer is not None
+    fit, seen = wrapper.trainer.fit, []
+
+    def spy(rollout: Rollout) -> float:
+        seen.append(rollout)
+        return fit(rollout)
+
+    wrapper.trainer.fit = spy  # type: ignore[method-assign]
+    try:
+        _rollouts(wrapper, 1)
+        wrapper.wait_model_fit()
+        recorder = wrapper._recorder
+        assert not np.shares_memory(seen[0].obs.numpy(), recorder.obs)
+        assert not np.shares_memory(seen[0].actions.numpy(), recorder.actions)
+    finally:
+        wrapper.close()
+
+
+def test_a_failing_fit_raises_at_the_join() -> None:
+    wrapper = _wrapper("background")
+    assert wrapper.trainer is not None
+
+    def broken(rollout: Rollout) -> float:
+        raise FloatingPointError("the model's loss is not finite")
+
+    wrapper.trainer.fit = broken  # type: ignore[method-assign]
+    _rollouts(wrapper, 1)
+    with pytest.raises(FloatingPointError, match="not finite"):
+        wrapper.wait_model_fit()
+    wrapper.close()
+
+
+def test_model_fit_is_checked() -> None:
+    with pytest.raises(ValueError, match="model_fit"):
+        _wrapper("thread")
+
+
+def test_background_fit_alone() -> None:
+    fits = BackgroundFit()
+    info: dict[str, float] = {}
+    fits.submit(lambda: 2.0, info)
+    with pytest.raises(RuntimeError, match="already in flight"):
+        fits.submit(lambda: 3.0, {})
+    result = fits.join()
+    assert result is not None and result.loss == 2.0 and info["model_train_loss"] == 2.0
+    fits.close()
+
+
+def test_rollout_clone_shares_no_memory() -> None:
+    obs = torch.zeros(3, 2, 4)
+    rollout = Rollout(obs=obs[:2], actions=torch.zeros(2, 2, dtype=torch.long),
+                      rewards=torch.ones(2, 2), next_obs=obs[1:], terminated=torch.zeros(2, 2,
+                      dtype=torch.bool), truncated=torch.zeros(2, 2, dtype=torch.bool),
+                      valid=torch.ones(2, 2, dtype=torch.bool), values=torch.zeros(2, 2))
+    copy = rollout.clone()
+    obs.fill_(7.0)
+    assert copy.obs.eq(0).all() and copy.next_obs.eq(0).all() and copy.forced is None
