@@ -12,6 +12,8 @@
 #       --metric losses/entropy
 #   pome report docs/results/evidence2/runs/minatar docs/results/minatar_study/runs \
 #       --out docs/results/evidence2/report/minatar --metric losses/entropy
+#   pome report docs/results/evidence2/runs/minatar docs/results/evidence2/runs/minatar-control \
+#       --out docs/results/evidence2/report/minatar-control --metric losses/entropy
 #
 # OUT (default sweeps/evidence2) holds the worktree and the sweeps (not committed).
 set -euo pipefail
@@ -42,6 +44,8 @@ STUDY_GROUPS=(
   "mujoco  mujoco-pome-falls    mujoco-pome     $FALLS          10"
   "mujoco  mujoco-clean-critic  $CLEAN          $FALLS          10"
   "mujoco  mujoco-halfcheetah   mujoco-ppo,mujoco-pome,mujoco-decay HalfCheetah-v4 15"
+  # the same-machine control of the MinAtar comparison: PPO and constant-α POME rerun here
+  "minatar-control minatar-control minatar-ppo,minatar-pome $MINATAR 50"
 )
 for group in "${STUDY_GROUPS[@]}"; do
   read -r domain name variant envs runs <<< "$group"
