@@ -104,6 +104,7 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
         # PRESET or PRESET+KEY=VALUE+...: a preset with overrides of its own, in the order given
         chosen = [t for t in args.presets.split(",") if t.split("+")[0] in presets]
         presets = tuple(chosen) or presets
+    baseline = presets[0].split("+")[0]  # the first row's preset, without its own overrides
     env = args.env if (suite == "atari" and args.env) else SUITE_ENVS[suite]
     if suite == "minatar" and args.minatar_env:
         env = args.minatar_env
@@ -117,16 +118,14 @@ def run_suite(suite: str, args: argparse.Namespace) -> dict[str, Any]:
     for rep in range(args.repeats):
         for name in names:
             if name == "raw-env":
-                payload = {"preset": presets[0].split("+")[0], "env": env,
-                           "overrides": overrides,
+                payload = {"preset": baseline, "env": env, "overrides": overrides,
                            "steps": 2048 if args.smoke else args.raw_steps}
                 res = run_worker("raw_env", payload, args.timeout)
             elif name == "sb3-ppo":
                 payload = {"env": env, "iterations": iterations, "warmup": warmup,
                            "device": args.device}
                 if suite == "mujoco":
-                    payload["threads"] = _preset_threads(presets[0].split("+")[0], env,
-                                                         overrides)
+                    payload["threads"] = _preset_threads(baseline, env, overrides)
                     payload["num_steps"] = 64 if args.smoke else 2048
                     res = run_worker("sb3_mujoco", payload, args.timeout)
                 else:

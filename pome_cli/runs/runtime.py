@@ -104,8 +104,8 @@ def resolve_model_fit(
     none it slows the update it runs beside) and for a convolutional model (``conv_model``:
     the grid and frame models, whose kernels release Python's GIL for most of the fit; an MLP
     model's fit is bound by per-operator overhead, which holds the GIL, so the two threads take
-    turns). Measured on 2 cores (docs/performance.md): MinAtar 0.54 → 0.74 × PPO; MuJoCo 0.77
-    → 0.65 ×; CartPole 0.74 → 0.76 ×; Atari with 2 threads 0.73 → 0.70 ×. ``auto`` is
+    turns). Measured on 2 cores, inline → background (docs/performance.md): MinAtar 0.55 → 0.79 ×
+    PPO; MuJoCo 0.77 → 0.65 ×; CartPole 0.74 → 0.76 ×; Atari with 2 threads 0.73 → 0.70 ×. ``auto`` is
     ``background`` where both hold, else ``inline``. ``background`` where they do not, or on a
     device other than the CPU and CUDA, runs inline with the notice; on CUDA it is kept (the
     fit's kernels queue beside the learner's; not measured on a GPU yet).

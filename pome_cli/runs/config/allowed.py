@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 from pome_cli.runs.suggest import did_you_mean
-from wrappers.choices import FRAME_PREDICTIONS, MODEL_OBJECTIVES, TARGETS
+from wrappers.choices import FRAME_PREDICTIONS, MODEL_FITS, MODEL_OBJECTIVES, TARGETS
 
 SCHEDULES = ("constant", "linear")
 """``ppo.clip_schedule`` and ``pome.alpha_schedule``: held, or annealed linearly to 0."""
@@ -30,9 +30,9 @@ COMPILE_MODES = ("none", "default", "reduce-overhead", "auto")
 """``compile``: eager, ``torch.compile`` (inductor), ``torch.compile`` with CUDA graphs, or
 inductor where it can generate code (a C++ compiler on the CPU, Triton on CUDA), else eager."""
 
-MODEL_FIT_MODES = ("auto", "inline", "background")
-"""``model_fit``: the dynamics model's fit in the step that ends a rollout, on a thread of its
-own beside the update and the next rollout, or on its own thread where a CPU core is free."""
+MODEL_FIT_MODES = ("auto", *MODEL_FITS)
+"""``model_fit``: the wrapper's ``"inline"`` and ``"background"``, or ``"auto"``: background
+where it pays (:func:`pome_cli.runs.runtime.resolve_model_fit`)."""
 
 
 def choices() -> dict[str, tuple[str, ...]]:
