@@ -77,9 +77,9 @@ def stable_rows(metrics_csv: Path) -> list[dict[str, str]]:
         ]
 
 
-def run(family: str, run_dir: Path, *overrides: str) -> list[dict[str, str]]:
+def run(family: str, run_dir: Path, *overrides: str) -> tuple[list[dict[str, str]], str]:
     """Runs ``family``'s eight iterations into ``run_dir`` (with ``overrides``, e.g.
-    ``model_fit=inline``); its stable metrics rows."""
+    ``model_fit=inline``); its stable metrics rows and what it printed."""
     args = RUNS[family]
     proc = run_pome(
         "run", *args, "--seed", "1", "--total-timesteps", str(ITERATIONS * batch_size(args)),
@@ -87,7 +87,7 @@ def run(family: str, run_dir: Path, *overrides: str) -> list[dict[str, str]]:
     )
     if proc.returncode != 0:
         raise RuntimeError(f"{family}: pome run failed:\n{proc.stderr[-2000:]}")
-    return stable_rows(run_dir / "metrics.csv")
+    return stable_rows(run_dir / "metrics.csv"), proc.stdout + proc.stderr
 
 
 def frozen(family: str) -> dict:
@@ -98,7 +98,7 @@ def main() -> None:
     DATA.mkdir(parents=True, exist_ok=True)
     for family in sys.argv[1:] or RUNS:
         with tempfile.TemporaryDirectory() as tmp:
-            rows = run(family, Path(tmp) / "run")
+            rows, _ = run(family, Path(tmp) / "run")
         record = {"environment": environment(), "args": list(RUNS[family]), "rows": rows}
         (DATA / f"{family}.json").write_text(json.dumps(record, indent=1) + "\n")
         print(f"{family}: {len(rows)} rows")

@@ -38,10 +38,19 @@ __all__ = ["BackgroundFit", "ModelFit"]
 
 
 class ModelFit(NamedTuple):
-    """One fit's result: its mean loss and the seconds it ran (on its own thread)."""
+    """One fit's result: its mean loss and the seconds it ran (on its own thread or in its
+    own process)."""
 
     loss: float
     seconds: float
+
+    def fill(self, info: dict[str, Any] | None) -> ModelFit:
+        """Writes the result into a rollout's info dict (``model_train_loss``,
+        ``model_train_time_s``; ``None``: nothing) and returns it."""
+        if info is not None:
+            info["model_train_loss"] = self.loss
+            info["model_train_time_s"] = self.seconds
+        return self
 
 
 class BackgroundFit:
@@ -82,11 +91,7 @@ class BackgroundFit:
         if future is None:
             return None
         self._future = self._info = None
-        result = future.result()
-        if info is not None:
-            info["model_train_loss"] = result.loss
-            info["model_train_time_s"] = result.seconds
-        return result
+        return future.result().fill(info)
 
     def close(self) -> None:
         """Joins the fit in flight (its exception, if any, is raised) and stops the thread."""

@@ -18,9 +18,13 @@ FRAME_PREDICTIONS = ("newest", "all")
 """What a frame-stack model predicts: the newest frame (the three known ones are copied), or
 all frames of the next stack."""
 
-MODEL_FITS = ("inline", "background")
+MODEL_FITS = ("inline", "background", "process")
 """When the wrapper fits its dynamics model to a rollout: ``"inline"``, in the step that ends
-the rollout, before it returns; or ``"background"``, on a thread of its own, while the learner
+the rollout, before it returns; ``"background"``, on a thread of its own, while the learner
 updates its policy and collects the next rollout, joined before the model is next used (the
-next rollout's bonuses, a checkpoint, a changed setting read back). Both fit the same model to
-the same data in the same order: the same numbers."""
+next rollout's bonuses, a checkpoint, a changed setting read back); or ``"process"``, the same
+in a worker process (for models whose fit holds Python's GIL). All three fit the same model
+to the same data in the same order: the same numbers."""
+
+DEFERRED_MODEL_FITS = ("background", "process")
+"""The ``MODEL_FITS`` that run beside the learner and are joined later."""

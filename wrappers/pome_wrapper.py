@@ -17,7 +17,7 @@ import torch
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from torch import nn
 
-from wrappers.choices import MODEL_OBJECTIVES
+from wrappers.choices import DEFERRED_MODEL_FITS, MODEL_OBJECTIVES
 from wrappers.models import default_dynamics_model, observation_scale
 from wrappers.pome_core import TARGETS, ValueFn, batched_values, compute_pome
 from wrappers.pome_data import Rollout
@@ -155,7 +155,9 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             (:mod:`wrappers.background_fit`), joined at the next rollout's end (its bonuses
             need the fitted model), by :meth:`state_dict`, by :meth:`close` or by
             :meth:`wait_model_fit`: the same numbers, the fit hidden behind the learner's
-            update and next rollout where a CPU core is free. Until it is joined, the
+            update and next rollout where a CPU core is free; ``"process"`` the same in a
+            worker process (:mod:`wrappers.process_fit`; the model must pickle), for models
+            whose fit holds Python's GIL (an MLP's). Until it is joined, the
             rollout's ``info`` holds NaN as ``model_train_loss`` and ``model_train_time_s``;
             the join writes them into that same dict. Read the model from outside only after
             :meth:`wait_model_fit`.
@@ -385,8 +387,9 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
     def _finish_rollout(self) -> dict[str, Any]:
         """Record → :class:`Rollout` → :func:`compute_pome` → model update → the info dict.
 
-        ``model_fit="background"``: the previous rollout's fit is joined first (the bonuses
-        need the model it left), and this rollout's fit is started on its thread."""
+        ``model_fit="background"`` or ``"process"``: the previous rollout's fit is joined first
+        (the bonuses need the model it left), and this rollout's fit is started on its thread
+        or in its process."""
         joined = time.perf_counter()
         self.wait_model_fit()
         started = time.perf_counter()
@@ -405,7 +408,7 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             obs_scale=self._obs_scale,
             clip_bonus=self.clip_bonus,
         )
-        if self.model_fit == "background":
+        if self.model_fit in DEFERRED_MODEL_FITS:
             info = result.as_info()
             info["advantage_time_s"] = time.perf_counter() - started
             self._train_model_in_background(rollout, info)
@@ -419,7 +422,7 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         return info
 
     def close(self, **kwargs: Any) -> None:
-        """Joins the model's fit in flight, stops its thread and closes the envs."""
+        """Joins the model's fit in flight, stops its thread or process and closes the envs."""
         try:
             self.close_model_fit()
         finally:

@@ -19,6 +19,7 @@ from wrappers.background_fit import BackgroundFit, ModelFit
 from wrappers.choices import MODEL_FITS
 from wrappers.model_trainer import DynamicsModelTrainer, shuffle_generator
 from wrappers.pome_data import Rollout
+from wrappers.process_fit import ProcessFit
 from wrappers.validation import (
     check_autocast_dtype,
     check_choice,
@@ -60,7 +61,8 @@ class WrapperState:
     """The dynamics model, its trainer and the settings a learner may change between rollouts.
 
     With ``model_fit="background"`` the model's fit on a rollout runs on a thread of its own
-    (:class:`~wrappers.background_fit.BackgroundFit`) until it is joined: a trainer setting
+    (:class:`~wrappers.background_fit.BackgroundFit`), with ``"process"`` in a worker process
+    (:class:`~wrappers.process_fit.ProcessFit`), until it is joined: a trainer setting
     changed meanwhile is kept and handed to the trainer after the fit (it applies to the next
     fit, as it would in sequence), and :meth:`state_dict` and :meth:`load_state_dict` join the
     fit first.
@@ -83,7 +85,9 @@ class WrapperState:
         """Checks and keeps the settings (before the trainer exists)."""
         self.trainer = None
         self.model_fit = check_choice("model_fit", model_fit, MODEL_FITS)
-        self._fits = BackgroundFit()
+        self._fits: BackgroundFit | ProcessFit = (
+            ProcessFit() if model_fit == "process" else BackgroundFit()
+        )
         self._pending_settings: dict[str, Any] = {}
         """Trainer settings changed while a fit was in flight: ``attribute → value``."""
         self.model_epochs = model_epochs
@@ -128,16 +132,19 @@ class WrapperState:
 
     def _train_model_in_background(self, rollout: Rollout, info: dict[str, Any]) -> None:
         """Starts the update of :meth:`_train_model` on a copy of the rollout, on the fit's
-        thread; ``info`` gets its ``model_train_loss`` and ``model_train_time_s`` when it is
-        joined (NaN until then)."""
+        thread or in its process; ``info`` gets its ``model_train_loss`` and
+        ``model_train_time_s`` when it is joined (NaN until then)."""
         info["model_train_loss"] = info["model_train_time_s"] = float("nan")
         if self.trainer is None:
+            return
+        if isinstance(self._fits, ProcessFit):
+            self._fits.submit(self.trainer, rollout, info)  # serialised: a copy
             return
         copy = rollout.clone()
         self._fits.submit(lambda: self._train_model(copy), info)
 
     def wait_model_fit(self) -> ModelFit | None:
-        """Waits for the model's fit in flight (``model_fit="background"``), fills its
+        """Waits for the model's fit in flight (``"background"`` or ``"process"``), fills its
         rollout's ``info`` with its loss and seconds and returns them; ``None`` when no fit is
         in flight. Call it before reading the model or its optimizer from outside."""
         result = self._fits.join()
@@ -160,7 +167,7 @@ class WrapperState:
             setattr(self.trainer, attr, value)
 
     def close_model_fit(self) -> None:
-        """Joins the fit in flight and stops its thread."""
+        """Joins the fit in flight and stops its thread or process."""
         self.wait_model_fit()
         self._fits.close()
 

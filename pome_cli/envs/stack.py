@@ -48,7 +48,8 @@ class EnvStack:
         seed: the wrapper's seed (its model's initial weights and minibatches).
         autocast_dtype: bf16, or ``None`` (float32).
         model_compile_mode: ``torch.compile`` mode of the dynamics model's training loss.
-        model_fit: the wrapper's ``model_fit``: ``"inline"`` or ``"background"``.
+        model_fit: the wrapper's ``model_fit``: ``"inline"``, ``"background"`` or
+            ``"process"``.
 
     Raises:
         ValueError: the normalisation or the wrapper cannot handle the envs' spaces.

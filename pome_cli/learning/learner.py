@@ -14,9 +14,10 @@ Each iteration of :meth:`PPOTrainer.train` is the paper's Algorithm 1:
 4. the PPO update of the actor-critic (:class:`~pome_cli.learning.ppo_update.PPOUpdate`);
 5. the iteration's metrics, and a checkpoint every ``checkpoint_every`` iterations.
 
-``model_fit`` (:func:`~pome_cli.runs.runtime.resolve_model_fit`) ``background``: the wrapper
-fits its model on a thread of its own from the end of step 2 on, beside the update and the
-next rollout, and joins it where the next rollout's bonuses need the model. An iteration's
+``model_fit`` (:func:`~pome_cli.runs.runtime.resolve_model_fit`) ``background`` or
+``process``: the wrapper fits its model on a thread or in a process of its own from the end of
+step 2 on, beside the update and the next rollout, and joins it where the next rollout's
+bonuses need the model. An iteration's
 metrics row (which holds the fit's loss) is then written once the fit is joined, at the end of
 the next rollout; on a checkpoint's iteration, the last one and a stop, the fit is joined
 after the update and the row written at once, so that a checkpoint never runs ahead of
@@ -187,7 +188,8 @@ class PPOTrainer:
             + f" | target {self.cfg.pome.target} | device {self.device} {self.precision}"
             + ("" if self.compile_mode == "none" else f" | compile {self.compile_mode}")
             + ("" if self.host_policy is None else " | rollout policy in NumPy")
-            + (" | model fit in background" if self.model_fit == "background" else "")
+            + {"background": " | model fit in background",
+               "process": " | model fit in its own process"}.get(self.model_fit, "")
         )
 
     def _actions_text(self) -> str:
@@ -273,7 +275,7 @@ class PPOTrainer:
                 losses = self.ppo_update(buffers, pome_info, clip_coef)
             self.iteration = iteration
             metrics = self._metrics(pome_info, losses, episodes, timer, step_rate)
-            if self.model_fit == "background" and not (
+            if self.model_fit != "inline" and not (
                 stop or iteration == last_iteration or checkpointing.saves_now(self)
             ):
                 pending = (metrics, pome_info)
@@ -398,7 +400,7 @@ class PPOTrainer:
     ) -> IterationMetrics:
         """``metrics`` with its rollout's model-fit loss and seconds, as the wrapper wrote
         them into ``pome_info`` (``join``: after joining the fit in flight, that rollout's)."""
-        if self.model_fit != "background":
+        if self.model_fit == "inline":
             return metrics
         if join:
             self.envs.pome.wait_model_fit()

@@ -97,42 +97,51 @@ def cpu_cores() -> int:
 def resolve_model_fit(
     mode: str, device: torch.device, *, threads: int, cores: int, conv_model: bool
 ) -> tuple[str, str | None]:
-    """``model_fit`` for this process: ``"inline"`` or ``"background"``, and a one-line notice
-    when a ``background`` asked for would not pay here and the fit runs inline instead.
+    """``model_fit`` for this process: ``"inline"``, ``"background"`` or ``"process"``, and a
+    one-line notice when the mode asked for would not pay or cannot run here and the fit runs
+    inline instead.
 
-    On a CPU the fit on its own thread pays only with a core beside torch's ``threads`` (with
-    none it slows the update it runs beside) and for a convolutional model (``conv_model``:
-    the grid and frame models, whose kernels release Python's GIL for most of the fit; an MLP
-    model's fit is bound by per-operator overhead, which holds the GIL, so the two threads take
-    turns). Measured on 2 cores, inline → background (docs/performance.md): MinAtar 0.55 → 0.79 ×
-    PPO; MuJoCo 0.77 → 0.65 ×; CartPole 0.74 → 0.76 ×; Atari with 2 threads 0.73 → 0.70 ×. ``auto`` is
-    ``background`` where both hold, else ``inline``. ``background`` where they do not, or on a
-    device other than the CPU and CUDA, runs inline with the notice; on CUDA it is kept (the
-    fit's kernels queue beside the learner's; not measured on a GPU yet).
+    On a CPU a fit beside the learner pays only with a core beside torch's ``threads`` (with
+    none it slows the update it runs beside). On a thread (``background``) it pays only for a
+    convolutional model (``conv_model``: the grid and frame models, whose kernels release
+    Python's GIL for most of the fit); an MLP model's fit is bound by per-operator overhead,
+    which holds the GIL, so the two threads take turns, and it pays in a process of its own
+    (``process``). Measured on 2 cores (docs/performance.md): MinAtar inline 0.55 × PPO,
+    background 0.79 ×, process 0.81 × (background 0.80 × in that run); MuJoCo inline 0.77 ×,
+    background 0.65 ×, process 1.00 × (inline 0.81 × in that run); CartPole inline 0.66 ×,
+    process 0.70 ×; Atari with 2 threads inline 0.73 ×, background 0.70 ×. ``auto`` is
+    ``background`` for a convolutional model and ``process`` for an MLP model where a core is
+    free, else ``inline``. A mode asked for that would not pay runs inline with the notice, as does
+    ``process`` off the CPU (its worker trains on the CPU) and ``background`` on a device
+    other than the CPU and CUDA. ``background`` on CUDA is kept (the fit's kernels queue
+    beside the learner's; not measured on a GPU yet).
     """
     if mode == "inline":
         return "inline", None
-    if device.type == "cpu":
-        problem = None
-        if cores <= threads:
-            problem = (f"needs a CPU core beside torch's {threads} thread"
-                       f"{'s' if threads != 1 else ''}, and this process may use {cores}")
-        elif not conv_model:
-            problem = ("does not pay for an MLP dynamics model (its fit is bound by "
-                       "per-operator overhead, which holds Python's GIL)")
-        if problem is None:
-            return "background", None
+    fallback = "the dynamics model trains inline"
+    if device.type != "cpu":
         if mode == "auto":
             return "inline", None
-        return "inline", f"model_fit=background {problem}: the dynamics model trains inline"
-    if mode == "auto":
-        return "inline", None
-    if device.type != "cuda":
+        if mode == "background" and device.type == "cuda":
+            return "background", None
+        where = "on the CPU or CUDA" if mode == "background" else "on the CPU"
+        return "inline", f"model_fit={mode} runs {where}, not {device.type}: {fallback}"
+    if cores <= threads:
+        if mode == "auto":
+            return "inline", None
         return "inline", (
-            f"model_fit=background runs on the CPU or CUDA, not {device.type}: the dynamics "
-            "model trains inline"
+            f"model_fit={mode} needs a CPU core beside torch's {threads} thread"
+            f"{'s' if threads != 1 else ''}, and this process may use {cores}: {fallback}"
         )
-    return "background", None
+    if mode == "auto":
+        return ("background" if conv_model else "process"), None
+    if mode == "background" and not conv_model:
+        return "inline", (
+            "model_fit=background does not pay for an MLP dynamics model (its fit is bound by "
+            "per-operator overhead, which holds Python's GIL; model_fit=process runs it in a "
+            f"process of its own): {fallback}"
+        )
+    return mode, None
 
 
 def native_bf16(device: torch.device, cpu_flags: str | None = None) -> bool:

@@ -1,11 +1,12 @@
-"""``model_fit``: where the learner fits the dynamics model on its own thread, and what it
-writes then: the inline run's metrics rows and checkpoints, each row once its fit is joined,
-never a checkpoint ahead of ``metrics.csv``."""
+"""``model_fit``: where the learner fits the dynamics model on its own thread or in its own
+process, and what it writes then: the inline run's metrics rows and checkpoints, each row once
+its fit is joined, never a checkpoint ahead of ``metrics.csv``."""
 
 from __future__ import annotations
 
 import csv
 import math
+import multiprocessing
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +31,9 @@ CPU, CUDA = torch.device("cpu"), torch.device("cuda")
     [
         ("inline", CPU, 1, 2, True, "inline", None),
         ("auto", CPU, 1, 2, True, "background", None),
-        ("auto", CPU, 1, 2, False, "inline", None),
+        ("auto", CPU, 1, 2, False, "process", None),
         ("auto", CPU, 2, 2, True, "inline", None),
+        ("auto", CPU, 2, 2, False, "inline", None),
         ("auto", CPU, 1, 1, True, "inline", None),
         ("auto", CUDA, 1, 16, True, "inline", None),
         ("background", CPU, 1, 2, True, "background", None),
@@ -40,6 +42,10 @@ CPU, CUDA = torch.device("cpu"), torch.device("cuda")
         ("background", CPU, 1, 2, False, "inline", "does not pay for an MLP"),
         ("background", CUDA, 1, 1, False, "background", None),
         ("background", torch.device("mps"), 1, 8, True, "inline", "not mps"),
+        ("process", CPU, 1, 2, False, "process", None),
+        ("process", CPU, 1, 2, True, "process", None),
+        ("process", CPU, 1, 1, False, "inline", "model_fit=process needs a CPU core"),
+        ("process", CUDA, 1, 16, False, "inline", "runs on the CPU, not cuda"),
     ],
 )
 def test_resolve_model_fit(
@@ -75,10 +81,10 @@ def test_auto_is_background_for_the_grid_model_on_a_free_core(monkeypatch: Any) 
     assert "model fit in background" in out and "model_fit" not in err
 
 
-def _train(run_dir: Path, model_fit: str, stop: Any = None, on_iteration: Any = None
-           ) -> PPOTrainer:
+def _train(run_dir: Path, model_fit: str, stop: Any = None, on_iteration: Any = None,
+           preset: str = "minatar-pome") -> PPOTrainer:
     cfg = config_mod.resolve(
-        "minatar-pome",
+        preset,
         ["env.num_envs=2", "ppo.num_steps=16", "checkpoint_every=3", f"model_fit={model_fit}"],
         {"ppo.total_timesteps": 7 * 32},
     )
@@ -107,11 +113,24 @@ def two_cores(monkeypatch: Any, one_thread: None) -> None:
     monkeypatch.setattr(learner_mod, "cpu_cores", lambda: 2)
 
 
+def test_auto_is_a_process_for_the_mlp_model_on_a_free_core(monkeypatch: Any) -> None:
+    monkeypatch.setattr(learner_mod, "cpu_cores", lambda: 2)
+    code, out, err = pome_in_process(
+        "run", "--preset", "cartpole-pome", "--dry-run", "env.num_envs=2", "ppo.num_steps=8",
+    )
+    assert code == 0, err
+    assert "model fit in its own process" in out and "model_fit" not in err
+
+
 @pytest.mark.usefixtures("two_cores")
-def test_the_background_run_writes_the_inline_runs_rows_and_checkpoints(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("preset", "model_fit"),
+                         [("minatar-pome", "background"), ("cartpole-pome", "process")])
+def test_a_deferred_run_writes_the_inline_runs_rows_and_checkpoints(
+    tmp_path: Path, preset: str, model_fit: str
+) -> None:
     seen: list[int] = []
-    _train(tmp_path / "inline", "inline")
-    _train(tmp_path / "background", "background",
+    _train(tmp_path / "inline", "inline", preset=preset)
+    _train(tmp_path / "background", model_fit, preset=preset,
            on_iteration=lambda m: seen.append(int(m["iteration"])))
     want, got = _rows(tmp_path / "inline"), _rows(tmp_path / "background")
     assert len(got) == 7 and got == want
@@ -142,11 +161,16 @@ class _StopAt:
 
 
 @pytest.mark.usefixtures("two_cores")
-def test_a_stop_writes_every_row_before_its_checkpoint(tmp_path: Path) -> None:
-    _train(tmp_path / "inline", "inline")
+@pytest.mark.parametrize(("preset", "model_fit"),
+                         [("minatar-pome", "background"), ("cartpole-pome", "process")])
+def test_a_stop_writes_every_row_before_its_checkpoint(
+    tmp_path: Path, preset: str, model_fit: str
+) -> None:
+    _train(tmp_path / "inline", "inline", preset=preset)
     stop = _StopAt(4)  # reported once rollout 5 has ended: the run stops after iteration 5
-    _train(tmp_path / "background", "background", stop=stop, on_iteration=stop)
+    _train(tmp_path / "background", model_fit, preset=preset, stop=stop, on_iteration=stop)
     rows = _rows(tmp_path / "background")
     latest = load_checkpoint(tmp_path / "background" / "checkpoints" / "latest.pt")
     assert latest["iteration"] == len(rows) == 5
     assert rows == _rows(tmp_path / "inline")[:5]
+    assert multiprocessing.active_children() == []  # a fit's worker ends with its run

@@ -1,10 +1,14 @@
-"""``model_fit="background"``: the dynamics model's fit on its own thread gives the inline
-path's numbers, hands its results over when joined, and keeps a setting changed meanwhile for
-the next fit."""
+"""``model_fit="background"`` and ``"process"``: the dynamics model's fit on its own thread or
+in its own process gives the inline path's numbers, hands its results over when joined, and
+keeps a setting changed meanwhile for the next fit."""
 
 from __future__ import annotations
 
+import copy
+import os
+import signal
 import threading
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -15,9 +19,11 @@ import torch
 from wrappers import PomeVectorWrapper
 from wrappers.background_fit import BackgroundFit
 from wrappers.pome_data import Rollout
+from wrappers.process_fit import ProcessFit
 
 NUM_STEPS = 16
 NUM_ENVS = 4
+DEFERRED = pytest.mark.parametrize("mode", ["background", "process"])
 
 
 def _wrapper(model_fit: str, **kwargs: Any) -> PomeVectorWrapper:
@@ -49,8 +55,9 @@ def _params(wrapper: PomeVectorWrapper) -> list[torch.Tensor]:
     return [p.detach().clone() for p in wrapper.dynamics_model.parameters()]
 
 
-def test_background_fit_gives_the_inline_numbers() -> None:
-    inline, background = _wrapper("inline"), _wrapper("background")
+@DEFERRED
+def test_a_deferred_fit_gives_the_inline_numbers(mode: str) -> None:
+    inline, background = _wrapper("inline"), _wrapper(mode)
     try:
         want = _rollouts(inline, 4)
         got = _rollouts(background, 4)
@@ -69,8 +76,9 @@ def test_background_fit_gives_the_inline_numbers() -> None:
         background.close()
 
 
-def test_results_arrive_in_the_same_info_when_joined() -> None:
-    wrapper = _wrapper("background")
+@DEFERRED
+def test_results_arrive_in_the_same_info_when_joined(mode: str) -> None:
+    wrapper = _wrapper(mode)
     try:
         (info,) = _rollouts(wrapper, 1)
         assert np.isnan(info["model_train_loss"]) or wrapper._fits.in_flight
@@ -83,7 +91,8 @@ def test_results_arrive_in_the_same_info_when_joined() -> None:
         wrapper.close()
 
 
-def test_a_setting_changed_during_a_fit_applies_to_the_next_one() -> None:
+@DEFERRED
+def test_a_setting_changed_during_a_fit_applies_to_the_next_one(mode: str) -> None:
     """The fit in flight keeps the learning rate it started with, as inline, where the new
     rate is set after the fit."""
 
@@ -92,7 +101,7 @@ def test_a_setting_changed_during_a_fit_applies_to_the_next_one() -> None:
         wrapper.model_epochs = 1 + r % 2
         assert wrapper.model_lr == 1e-2 / (r + 2)  # read back as set, even while pending
 
-    inline, background = _wrapper("inline"), _wrapper("background")
+    inline, background = _wrapper("inline"), _wrapper(mode)
     try:
         want = _rollouts(inline, 3, anneal)
         got = _rollouts(background, 3, anneal)
@@ -108,8 +117,9 @@ def test_a_setting_changed_during_a_fit_applies_to_the_next_one() -> None:
         background.close()
 
 
-def test_the_checkpoint_holds_the_fitted_model() -> None:
-    inline, background = _wrapper("inline"), _wrapper("background")
+@DEFERRED
+def test_the_checkpoint_holds_the_fitted_model(mode: str) -> None:
+    inline, background = _wrapper("inline"), _wrapper(mode)
     try:
         _rollouts(inline, 2)
         _rollouts(background, 2)
@@ -117,9 +127,110 @@ def test_the_checkpoint_holds_the_fitted_model() -> None:
         assert not background._fits.in_flight
         for name, tensor in want["dynamics_model"].items():
             assert torch.equal(tensor, got["dynamics_model"][name]), name
+        assert str(want["model_optimizer"]) == str(got["model_optimizer"])
     finally:
         inline.close()
         background.close()
+
+
+@DEFERRED
+def test_a_checkpoint_loaded_between_fits_is_where_the_next_fit_starts(mode: str) -> None:
+    """A checkpoint restored into the wrapper while a fit is in flight is where the next fit
+    starts, as inline (the process's worker fits from the state it is sent)."""
+    source = _wrapper("inline")
+    try:
+        _rollouts(source, 2)
+        state = source.state_dict()
+    finally:
+        source.close()
+
+    def restore(wrapper: PomeVectorWrapper, r: int) -> None:
+        if r == 0:  # a copy: Adam's loaded moments alias the dict's tensors
+            wrapper.load_state_dict(copy.deepcopy(state))
+
+    inline, process = _wrapper("inline"), _wrapper(mode)
+    try:
+        want = _rollouts(inline, 3, restore)
+        got = _rollouts(process, 3, restore)
+        process.wait_model_fit()
+        for a, b in zip(want, got, strict=True):
+            np.testing.assert_array_equal(a["advantages"], b["advantages"])
+        for p, q in zip(_params(inline), _params(process), strict=True):
+            assert torch.equal(p, q)
+    finally:
+        inline.close()
+        process.close()
+
+
+@pytest.fixture
+def in_process() -> Iterator[tuple[PomeVectorWrapper, ProcessFit]]:
+    """A ``model_fit="process"`` wrapper after one rollout (its fit in flight), and its
+    :class:`ProcessFit`; closed after the test."""
+    wrapper = _wrapper("process")
+    fits = wrapper._fits
+    assert isinstance(fits, ProcessFit)
+    try:
+        _rollouts(wrapper, 1)
+        yield wrapper, fits
+    finally:
+        wrapper.close()
+
+
+def test_the_fit_runs_in_its_own_process_and_close_stops_it(
+    in_process: tuple[PomeVectorWrapper, ProcessFit],
+) -> None:
+    wrapper, fits = in_process
+    pid = fits.pid
+    assert pid is not None and pid != os.getpid()
+    os.kill(pid, signal.SIGINT)  # a Ctrl-C reaches the worker too: it goes on
+    assert wrapper.wait_model_fit() is not None
+    _rollouts(wrapper, 1)
+    assert fits.pid == pid  # one worker for every fit
+    wrapper.close()
+    assert fits.pid is None
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+
+
+def test_a_failing_fit_in_the_process_raises_at_the_join() -> None:
+    wrapper = _wrapper("process")
+    assert wrapper.trainer is not None
+    wrapper.trainer.obs_scale = "not a number"  # type: ignore[assignment]
+    try:
+        _rollouts(wrapper, 1)
+        with pytest.raises(ValueError, match="not a number"):
+            wrapper.wait_model_fit()
+    finally:
+        wrapper.close()
+
+
+def test_a_process_that_dies_is_an_error_at_the_join(
+    in_process: tuple[PomeVectorWrapper, ProcessFit],
+) -> None:
+    wrapper, fits = in_process
+    assert fits.pid is not None
+    os.kill(fits.pid, signal.SIGKILL)
+    with pytest.raises(RuntimeError, match="model-fit process died"):
+        wrapper.wait_model_fit()
+
+
+def test_a_model_that_cannot_be_pickled_is_refused_by_the_process_fit() -> None:
+    class Local(torch.nn.Module):  # a class inside a function: pickle cannot name it
+        def __init__(self) -> None:
+            super().__init__()
+            self.layer = torch.nn.Linear(2, 2)
+
+    from wrappers.model_trainer import DynamicsModelTrainer
+
+    fits = ProcessFit()
+    rollout = Rollout(obs=torch.zeros(2, 1, 2), actions=torch.zeros(2, 1, dtype=torch.long),
+                      rewards=torch.zeros(2, 1), next_obs=torch.zeros(2, 1, 2),
+                      terminated=torch.zeros(2, 1), truncated=torch.zeros(2, 1),
+                      valid=torch.ones(2, 1), values=torch.zeros(2, 1))
+    with pytest.raises(TypeError, match="cannot be pickled"):
+        fits.submit(DynamicsModelTrainer(Local()), rollout, {})
+    assert not fits.in_flight and fits.pid is None
+    fits.close()
 
 
 def test_the_fit_runs_on_its_own_thread_and_close_stops_it() -> None:
@@ -175,7 +286,7 @@ def test_a_failing_fit_raises_at_the_join() -> None:
 
 
 def test_model_fit_is_checked() -> None:
-    with pytest.raises(ValueError, match="model_fit"):
+    with pytest.raises(ValueError, match=r"model_fit.*process"):
         _wrapper("thread")
 
 

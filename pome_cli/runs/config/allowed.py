@@ -31,8 +31,8 @@ COMPILE_MODES = ("none", "default", "reduce-overhead", "auto")
 inductor where it can generate code (a C++ compiler on the CPU, Triton on CUDA), else eager."""
 
 MODEL_FIT_MODES = ("auto", *MODEL_FITS)
-"""``model_fit``: the wrapper's ``"inline"`` and ``"background"``, or ``"auto"``: background
-where it pays (:func:`pome_cli.runs.runtime.resolve_model_fit`)."""
+"""``model_fit``: the wrapper's ``"inline"``, ``"background"`` and ``"process"``, or
+``"auto"``: the one that pays here (:func:`pome_cli.runs.runtime.resolve_model_fit`)."""
 
 
 def choices() -> dict[str, tuple[str, ...]]:

@@ -193,10 +193,12 @@ class Config:
     model_fit: str = "auto"
     """When the dynamics model trains on a rollout: 'inline' (in the rollout's last step,
     before the PPO update), 'background' (on a thread of its own, beside the PPO update and
-    the next rollout, joined before the next rollout's bonuses: the same numbers) or 'auto'.
-    On a CPU it pays only with a core beside torch's threads and for the convolutional (grid,
-    frame) models: 'auto' is 'background' there and 'inline' elsewhere, and a 'background'
-    that would not pay runs inline with a one-line notice (docs/performance.md)."""
+    the next rollout, joined before the next rollout's bonuses: the same numbers), 'process'
+    (the same in a worker process, for the MLP models, whose fit holds Python's GIL) or
+    'auto'. On a CPU either pays only with a core beside torch's threads: 'auto' is
+    'background' for the convolutional (grid, frame) models and 'process' for the MLP models
+    there, and 'inline' elsewhere; a mode that would not pay runs inline with a one-line notice
+    (docs/performance.md)."""
     allow_family_mismatch: bool = False
     """Run a preset on an env of another family than the one it is made for (its base's:
     Atari, MinAtar, MuJoCo or classic control), e.g. an Atari preset on HalfCheetah-v4; false:

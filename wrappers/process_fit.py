@@ -1,0 +1,278 @@
+"""The dynamics model's fit in a process of its own: :class:`ProcessFit`.
+
+A thread hides a fit only where the fit's kernels release Python's GIL. An MLP model's fit is
+mostly per-operator overhead, which holds it, so a fit on a thread and the learner take
+turns. :class:`ProcessFit` runs the fit in a worker process instead, with an interpreter of
+its own.
+
+Each :meth:`ProcessFit.submit` sends the worker three things:
+
+- the trainer's whole state: the model's weights, Adam's moments, the learning rate and the
+  shuffling generator;
+- its settings;
+- a copy of the rollout.
+
+The worker restores that state into its own copy of the trainer, fits it to the rollout and
+sends the new state back. :meth:`ProcessFit.join` loads that state into the caller's trainer.
+So the caller's model, optimizer and generator end where an inline fit would have left them:
+the same fit of the same data in the same order, on the same number of torch threads. A
+setting or checkpoint the caller changes between fits reaches the worker with the next fit.
+
+Messages are plain data serialised with :func:`torch.save` and read back with
+``torch.load(weights_only=True)``. Only the model's module is pickled, once, from this process
+to its own worker when the worker is built.
+
+Example:
+
+    >>> import torch
+    >>> from wrappers.model_trainer import DynamicsModelTrainer
+    >>> from wrappers.pome_data import Rollout
+    >>> from wrappers.models import VectorDynamicsModel
+    >>> model = VectorDynamicsModel(3, 2, discrete_actions=True, hidden_size=8)
+    >>> trainer = DynamicsModelTrainer(model, seed=0)
+    >>> k, n = 4, 2
+    >>> rollout = Rollout(
+    ...     obs=torch.zeros(k, n, 3), actions=torch.zeros(k, n, dtype=torch.long),
+    ...     rewards=torch.ones(k, n), next_obs=torch.ones(k, n, 3),
+    ...     terminated=torch.zeros(k, n), truncated=torch.zeros(k, n),
+    ...     values=torch.zeros(k, n), valid=torch.ones(k, n))
+    >>> fits = ProcessFit()
+    >>> info = {}
+    >>> fits.submit(trainer, rollout, info)
+    >>> result = fits.join()
+    >>> result.loss == info["model_train_loss"] > 0
+    True
+    >>> fits.close()
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import multiprocessing
+import pickle
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from dataclasses import fields
+from multiprocessing.connection import Connection
+from typing import Any
+
+import torch
+
+from wrappers.background_fit import ModelFit
+from wrappers.model_trainer import DynamicsModelTrainer
+from wrappers.pome_data import Rollout
+
+__all__ = ["ProcessFit"]
+
+SETTINGS = ("epochs", "minibatches", "loss_coef", "max_grad_norm", "autocast_dtype",
+            "obs_scale", "objective")
+"""The trainer's settings sent with each fit (the learning rate is in its state)."""
+
+
+class ProcessFit:
+    """One fit of the dynamics model at a time, in a worker process (started on the first
+    :meth:`submit`, with ``spawn``).
+
+    :meth:`submit` starts a fit; :meth:`join` waits for it, loads the fitted state into the
+    trainer given to :meth:`submit`, writes its loss and seconds into the info dict given to
+    :meth:`submit` (``model_train_loss``, ``model_train_time_s``) and returns them.
+
+    A fit that raises in the worker is raised again by :meth:`join` when the exception can be
+    pickled, else as a :class:`RuntimeError` that carries the worker's traceback. A worker
+    that dies is a :class:`RuntimeError` at the join. The worker ignores SIGINT (the caller
+    decides when to stop; it is started with SIGINT ignored, so that a Ctrl-C while it starts
+    passes it by too), and it exits when its pipe closes.
+
+    Args:
+        threads: the worker's torch intra-op threads; ``None``: this process's count at the
+            first :meth:`submit`.
+    """
+
+    def __init__(self, *, threads: int | None = None) -> None:
+        self.threads = threads
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._trainer: DynamicsModelTrainer | None = None
+        self._info: dict[str, Any] | None = None
+
+    @property
+    def in_flight(self) -> bool:
+        """Whether a fit was submitted and not yet joined."""
+        return self._trainer is not None
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (``None`` before the first fit and after :meth:`close`)."""
+        return None if self._process is None else self._process.pid
+
+    def submit(
+        self, trainer: DynamicsModelTrainer, rollout: Rollout, info: dict[str, Any]
+    ) -> None:
+        """Sends the trainer's state and the rollout to the worker, which fits a copy of the
+        trainer; ``info`` gets the results when joined.
+
+        The rollout is serialised before this returns; the caller may refill its buffers at
+        once.
+
+        Raises:
+            RuntimeError: a fit is still in flight (join it first).
+            TypeError: the worker cannot be built: the model cannot be pickled (a model
+                class defined inside a function, for example).
+        """
+        if self._trainer is not None:
+            raise RuntimeError("a model fit is already in flight; join() it first")
+        conn = self._connection(trainer)
+        message = {
+            "state": trainer.state_dict(),
+            "settings": {name: getattr(trainer, name) for name in SETTINGS},
+            "rollout": {f.name: getattr(rollout, f.name) for f in fields(rollout)},
+        }
+        try:
+            conn.send_bytes(_dump(message))
+        except (BrokenPipeError, ConnectionResetError, EOFError) as exc:
+            message = self._died()
+            self._stop()
+            raise RuntimeError(message) from exc
+        self._trainer, self._info = trainer, info
+
+    def join(self) -> ModelFit | None:
+        """Waits for the fit in flight, loads its state into the trainer and returns its
+        result (``None``: none in flight)."""
+        trainer, info, conn = self._trainer, self._info, self._conn
+        if trainer is None or conn is None:
+            return None
+        self._trainer = self._info = None
+        try:
+            reply = _load(conn.recv_bytes())
+        except (EOFError, ConnectionResetError, OSError) as exc:
+            message = self._died()
+            self._stop()
+            raise RuntimeError(message) from exc
+        if "error" in reply:
+            error = reply["error"]
+            try:
+                exc = pickle.loads(error["pickled"]) if error["pickled"] else None
+            except Exception:
+                exc = None
+            if isinstance(exc, BaseException):
+                raise exc
+            raise RuntimeError(f"the model's fit failed in its process:\n{error['traceback']}")
+        trainer.load_state_dict(reply["state"])
+        return ModelFit(float(reply["loss"]), float(reply["seconds"])).fill(info)
+
+    def close(self) -> None:
+        """Joins the fit in flight (its exception, if any, is raised) and stops the worker."""
+        try:
+            self.join()
+        finally:
+            self._stop()
+
+    # ------------------------------------------------------------------ the worker
+    def _connection(self, trainer: DynamicsModelTrainer) -> Connection:
+        """The pipe to the worker, which is started on first use with the trainer's model
+        and its fixed arguments."""
+        if self._conn is not None:
+            return self._conn
+        build = {"model": trainer.model, "compile_mode": trainer.compile_mode}
+        try:
+            payload = pickle.dumps(build)
+        except (pickle.PicklingError, AttributeError, TypeError) as exc:
+            raise TypeError(
+                f"model_fit='process' sends the dynamics model to a worker process, and it "
+                f"cannot be pickled ({exc}); use model_fit='inline' or 'background'"
+            ) from None
+        context = multiprocessing.get_context("spawn")
+        ours, theirs = context.Pipe()
+        threads = self.threads if self.threads is not None else torch.get_num_threads()
+        process = context.Process(
+            target=_serve, args=(theirs, threads), name="pome-fit", daemon=True
+        )
+        with _sigint_ignored():  # inherited: a Ctrl-C while the worker starts passes it by
+            process.start()
+        theirs.close()
+        ours.send_bytes(payload)
+        self._process, self._conn = process, ours
+        return ours
+
+    def _stop(self) -> None:
+        conn, process = self._conn, self._process
+        self._conn = self._process = None
+        if conn is not None:
+            conn.close()  # the worker's recv ends: it exits
+        if process is not None:
+            process.join(timeout=30)
+            if process.is_alive():
+                process.kill()
+                process.join()
+
+    def _died(self) -> str:
+        process = self._process
+        if process is not None:
+            process.join(timeout=5)
+        code = None if process is None else process.exitcode
+        return f"the model-fit process died (exit code {code})"
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored in this process for the block (from the main thread; elsewhere the
+    handler cannot be changed and is left as it is). A process started meanwhile inherits
+    the ignored signal, and Python keeps it ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _dump(obj: Any) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getvalue()
+
+
+def _load(data: bytes) -> Any:
+    return torch.load(io.BytesIO(data), weights_only=True)
+
+
+def _serve(conn: Connection, threads: int) -> None:
+    """The worker: builds the trainer from the first message, then fits one rollout per
+    message until the pipe closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(threads)
+    try:
+        build = pickle.loads(conn.recv_bytes())
+    except EOFError:
+        return
+    trainer = DynamicsModelTrainer(build["model"], compile_mode=build["compile_mode"])
+    while True:
+        try:
+            message = _load(conn.recv_bytes())
+        except EOFError:
+            return
+        try:
+            trainer.load_state_dict(message["state"])
+            for name, value in message["settings"].items():
+                setattr(trainer, name, value)
+            rollout = Rollout(**message["rollout"])
+            started = time.perf_counter()
+            loss = float(trainer.fit(rollout))
+            reply = {"loss": loss, "seconds": time.perf_counter() - started,
+                     "state": trainer.state_dict()}
+        except Exception as exc:  # sent back, raised at the caller's join
+            try:
+                pickled = pickle.dumps(exc)
+            except Exception:
+                pickled = b""
+            reply = {"error": {"pickled": pickled, "traceback": traceback.format_exc()}}
+        try:
+            conn.send_bytes(_dump(reply))
+        except (BrokenPipeError, ConnectionResetError):
+            return
