@@ -1,14 +1,18 @@
-"""Helpers shared by the tests: run the ``pome`` command in a subprocess or in this process."""
+"""Helpers shared by the tests: run the ``pome`` command in a subprocess or in this process, and
+import or run the example scripts."""
 
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,3 +106,45 @@ def wrapper_call_state(wrapper: Any) -> Callable[[Any, dict[str, Any]], tuple[An
                 None if trainer is None else copy.deepcopy(trainer.state_dict()))
 
     return record
+
+
+EXAMPLE_FINAL = (
+    r"^final: target=(?P<target>\w+) global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) "
+    r"mean_last_20=(?P<mean>\S+)"
+)
+"""The start of the PPO example scripts' final summary line, as a regex pattern."""
+
+EXAMPLE_PROGRESS = re.compile(
+    r"^global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) mean_return_20=(?P<mean>\S+) "
+    r"SPS=\d+ approx_kl=\S+ clipfrac=\S+ model_loss=(?P<model_loss>\S+) "
+    r"discrepancy_median=(?P<median>\S+) alpha=(?P<alpha>\S+)$",
+    re.MULTILINE,
+)
+"""A progress line of the PPO example scripts."""
+
+
+def load_script(path: Path, name: str) -> ModuleType:
+    """Imports the script at ``path`` as the module ``name``, registered in ``sys.modules``."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_example(
+    script: Path, final: re.Pattern[str], *flags: str, timeout: float
+) -> tuple[re.Match[str], list[re.Match[str]]]:
+    """Runs an example script that must exit 0; returns its ``final`` and progress line matches."""
+    proc = subprocess.run(
+        [sys.executable, str(script), *flags],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    match = final.search(proc.stdout)
+    assert match is not None, proc.stdout[-2000:]
+    return match, list(EXAMPLE_PROGRESS.finditer(proc.stdout))

@@ -2,63 +2,28 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
-import subprocess
-import sys
 from types import ModuleType
 from typing import Any
 
 import numpy as np
 import pytest
 
-from tests.helpers import ROOT, generous
+from tests.helpers import EXAMPLE_FINAL, ROOT, generous, load_script, run_example
 
 EXAMPLE = ROOT / "examples" / "ppo_with_pome.py"
-FINAL = re.compile(
-    r"^final: target=(?P<target>\w+) global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) "
-    r"mean_last_20=(?P<mean>\S+)",
-    re.MULTILINE,
-)
-PROGRESS = re.compile(
-    r"^global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) mean_return_20=(?P<mean>\S+) "
-    r"SPS=\d+ approx_kl=\S+ clipfrac=\S+ model_loss=(?P<model_loss>\S+) "
-    r"discrepancy_median=(?P<median>\S+) alpha=(?P<alpha>\S+)$",
-    re.MULTILINE,
-)
+FINAL = re.compile(EXAMPLE_FINAL, re.MULTILINE)
 # CartPole pays +1 per step, and its shortest possible episode is 8 steps (the pole falls
 # fastest when pushed the same way every step); episodes are truncated at 500.
 MIN_EPISODE, MAX_EPISODE = 8, 500
 
 
-def run_example(*flags: str, timeout: float) -> tuple[re.Match[str], list[re.Match[str]]]:
-    """Runs the example as a script; returns the match of its final summary line, and those
-    of its progress lines."""
-    proc = subprocess.run(
-        [sys.executable, str(EXAMPLE), *flags],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    match = FINAL.search(proc.stdout)
-    assert match is not None, proc.stdout[-2000:]
-    return match, list(PROGRESS.finditer(proc.stdout))
-
-
-def load_example() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("ppo_with_pome", EXAMPLE)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_example_script_runs() -> None:
     match, progress = run_example(
-        "--total-timesteps", "4096", "--seed", "1", "--print-every", "2", timeout=generous(120)
+        EXAMPLE,
+        FINAL,
+        "--total-timesteps", "4096", "--seed", "1", "--print-every", "2",
+        timeout=generous(120),
     )
     assert match["target"] == "pome"
     assert int(match["steps"]) == 4096
@@ -122,7 +87,7 @@ def gae(deltas: np.ndarray, dones: np.ndarray, gamma: float, lam: float) -> np.n
 
 @pytest.mark.parametrize("target", ["pome", "model_free", "model_based"])
 def test_train_is_importable(target: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    example = load_example()
+    example = load_script(EXAMPLE, "ppo_with_pome")
     args = example.parse_args(
         ["--total-timesteps", "1024", "--target", target, "--no-anneal-alpha", "--seed", "3"]
     )
@@ -166,7 +131,7 @@ def test_train_is_importable(target: str, monkeypatch: pytest.MonkeyPatch) -> No
 
 
 def test_cli_rejects_unknown_target() -> None:
-    example = load_example()
+    example = load_script(EXAMPLE, "ppo_with_pome")
     with pytest.raises(SystemExit):
         example.parse_args(["--target", "gae"])
 
@@ -178,7 +143,10 @@ def test_example_learns_cartpole(target: str) -> None:
     # cores are shared). Seeds 1-5 ended at 371-500 with pome and seeds 1-4 at 391-500 with
     # model_free; a random policy gets ~22 and CartPole-v0's "solved" bar is 195.
     match, _ = run_example(
-        "--target", target, "--seed", "1", "--total-timesteps", "150000", timeout=generous(600)
+        EXAMPLE,
+        FINAL,
+        "--target", target, "--seed", "1", "--total-timesteps", "150000",
+        timeout=generous(600),
     )
     assert int(match["steps"]) >= 149_000
     assert float(match["mean"]) >= 300.0, match.group(0)

@@ -4,7 +4,6 @@ the sampled one."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -12,27 +11,23 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
 import torch
 
-from tests.helpers import ROOT, generous, spy_compute_pome
+from tests.helpers import (
+    EXAMPLE_FINAL,
+    ROOT,
+    generous,
+    load_script,
+    run_example,
+    spy_compute_pome,
+)
 from tests.wrappers.test_wrappers_standalone import imported_modules
 
 EXAMPLE = ROOT / "examples" / "ppo_continuous_with_pome.py"
-FINAL = re.compile(
-    r"^final: target=(?P<target>\w+) global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) "
-    r"mean_last_20=(?P<mean>\S+) seconds=(?P<seconds>\S+)$",
-    re.MULTILINE,
-)
-PROGRESS = re.compile(
-    r"^global_step=(?P<steps>\d+) episodes=(?P<episodes>\d+) mean_return_20=(?P<mean>\S+) "
-    r"SPS=\d+ approx_kl=\S+ clipfrac=\S+ model_loss=(?P<model_loss>\S+) "
-    r"discrepancy_median=(?P<median>\S+) alpha=(?P<alpha>\S+)$",
-    re.MULTILINE,
-)
+FINAL = re.compile(EXAMPLE_FINAL + r" seconds=(?P<seconds>\S+)$", re.MULTILINE)
 # Pendulum-v1: episodes are truncated at exactly 200 steps; a step costs at most
 # θ² + 0.1 θ̇² + 0.001 u² = π² + 0.1·8² + 0.001·2² ≈ 16.27; actions lie in [-2, 2].
 EPISODE_STEPS = 200
@@ -42,31 +37,14 @@ MAX_TORQUE = 2.0
 TINY = ("--total-timesteps", "1024", "--num-steps", "128", "--seed", "1")
 
 
-def load_example() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("ppo_continuous_with_pome", EXAMPLE)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_continuous_example_script_runs_on_pendulum() -> None:
-    proc = subprocess.run(
-        [sys.executable, str(EXAMPLE), *TINY, "--print-every", "1"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=generous(120),
+    match, progress = run_example(
+        EXAMPLE, FINAL, *TINY, "--print-every", "1", timeout=generous(120)
     )
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    match = FINAL.search(proc.stdout)
-    assert match is not None, proc.stdout[-2000:]
     assert match["target"] == "pome" and int(match["steps"]) == 1024
     # 256 steps per env: one finished (truncated) episode per env.
     assert int(match["episodes"]) == 4
     assert MIN_RETURN <= float(match["mean"]) <= 0.0, match.group(0)
-    progress = list(PROGRESS.finditer(proc.stdout))
     assert [int(m["steps"]) for m in progress] == [512, 1024]
     assert [int(m["episodes"]) for m in progress] == [0, 4]
     for m in progress:
@@ -135,7 +113,7 @@ def test_wrapper_records_clipped_actions_ppo_keeps_sampled(
 ) -> None:
     """The env and the wrapper's rollout get ``clip(a, low, high)``; the example's buffer and
     its PPO update (the ratio) use the sampled, unclipped ``a``."""
-    example = load_example()
+    example = load_script(EXAMPLE, "ppo_continuous_with_pome")
     events: list[tuple[str, np.ndarray]] = []  # ("sample" | "update", actions) in call order
 
     class RecordingAgent(example.Agent):  # type: ignore[name-defined, misc]

@@ -15,6 +15,7 @@ from torch import nn
 
 from tests.helpers import clone_rollout, spy_compute_pome, wrapper_call_state
 from tests.toy_envs import ToyVectorEnv
+from tests.wrappers.recording import Record, assert_infos_equal, record_rollouts
 from wrappers import (
     DynamicsModelTrainer,
     FrameDynamicsModel,
@@ -58,18 +59,6 @@ def assert_rollouts_equal(a: Rollout, b: Rollout) -> None:
         assert (x is None) == (y is None), f.name
         if x is not None:
             assert x.dtype == y.dtype and torch.equal(x, y), f.name
-
-
-def assert_infos_equal(a: dict[str, Any], b: dict[str, Any], skip: tuple[str, ...] = ()) -> None:
-    assert list(a) == list(b)
-    for key in a:
-        if key in skip:
-            continue
-        if isinstance(a[key], np.ndarray):
-            assert a[key].dtype == b[key].dtype, key
-            assert np.array_equal(a[key], b[key], equal_nan=True), key
-        else:
-            assert a[key] == b[key] or (np.isnan(a[key]) and np.isnan(b[key])), key
 
 
 def hand_rollout(k: int = 4, n: int = 3, seed: int = 0) -> Rollout:
@@ -161,9 +150,14 @@ def test_to_numpy_types() -> None:
 
 
 # --------------------------------------------------------------- wrapper = recorder + core
+def cycling_actions(step: int, num_envs: int) -> np.ndarray:
+    """Env ``i``'s action at ``step`` is ``(step + i) % 3``."""
+    return np.array([(step + i) % 3 for i in range(num_envs)])
+
+
 def record(
     mode: str, target: str, monkeypatch: pytest.MonkeyPatch, rollouts: int = 3
-) -> tuple[PomeVectorWrapper, list[dict[str, Any]], list[dict[str, Any]], list[tuple]]:
+) -> tuple[PomeVectorWrapper, list[Record], list[dict[str, Any]], list[tuple]]:
     """Runs the wrapper; returns it, what the test saw per rollout, the infos, and per
     rollout what the wrapper passed to compute_pome (rollout, model and trainer state)."""
     wrapper = PomeVectorWrapper(
@@ -182,25 +176,8 @@ def record(
         seed=0,
     )
     captured = spy_compute_pome(monkeypatch, wrapper_call_state(wrapper))
-    obs, _ = wrapper.reset(seed=0)
-    seen, infos = [], []
-    step = 0
-    for _ in range(rollouts):
-        cols: dict[str, list] = {"obs": [], "actions": [], "next": [], "rewards": []}
-        for _ in range(wrapper.num_steps):
-            actions = np.array([(step + i) % 3 for i in range(3)])
-            step += 1
-            nxt, rewards, _, _, info = wrapper.step(actions)
-            true_next = nxt.copy()
-            if "final_obs" in info:
-                for i in np.flatnonzero(info["_final_obs"]):
-                    true_next[i] = info["final_obs"][i]
-            for key, value in zip(cols, (obs, actions, true_next, rewards), strict=True):
-                cols[key].append(np.array(value))
-            obs = nxt
-        seen.append({key: np.stack(value) for key, value in cols.items()})
-        infos.append(info[wrapper.info_key])
-    return wrapper, seen, infos, captured
+    records, infos, _ = record_rollouts(wrapper, rollouts, cycling_actions)
+    return wrapper, records, infos, captured
 
 
 @pytest.mark.parametrize("mode", ["same_step_object", "next_step"])
@@ -208,14 +185,15 @@ def record(
 def test_compute_pome_on_the_recorded_rollout_is_the_wrappers_info(
     mode: str, target: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    wrapper, seen, infos, captured = record(mode, target, monkeypatch)
+    wrapper, records, infos, captured = record(mode, target, monkeypatch)
     assert len(captured) == len(infos) == 3
-    for d, info, (rollout, model, trainer_state) in zip(seen, infos, captured, strict=True):
+    for rec, info, (rollout, model, trainer_state) in zip(records, infos, captured, strict=True):
         # The rollout is what happened, with the true next states.
+        d = rec.arrays()
         np.testing.assert_array_equal(rollout.obs.numpy(), d["obs"])
         np.testing.assert_array_equal(rollout.actions.numpy(), d["actions"])
         np.testing.assert_array_equal(rollout.rewards.numpy(), d["rewards"])
-        np.testing.assert_array_equal(rollout.next_obs.numpy(), d["next"])
+        np.testing.assert_array_equal(rollout.next_obs.numpy(), d["next_obs"])
         np.testing.assert_array_equal(rollout.decisions.numpy(), info["valid"])
         assert rollout.next_values is not None
         # compute_pome on it, with the model as it was, is the wrapper's info.

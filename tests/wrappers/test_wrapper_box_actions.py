@@ -20,25 +20,29 @@ vector:
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
-from gymnasium.vector import AutoresetMode
 from torch import nn
 
 from tests.helpers import spy_compute_pome, wrapper_call_state
 from tests.paper_reference import ARRAY_FIELDS, SCALAR_FIELDS, paper_quantities
 from tests.toy_envs import MODES, Schedule, ToyVectorEnv, alternating
+from tests.wrappers.recording import (
+    ActionFn,
+    Record,
+    assert_infos_equal,
+    record_rollouts,
+    truncation_final_and_reset_obs,
+)
 from tests.wrappers.test_wrapper_reference import (
     SCHEDULES,
     CountingValueFn,
     value_np,
 )
-from tests.wrappers.test_wrapper_reference import Rollout as Record
 from wrappers import (
     DynamicsModelTrainer,
     PomeVectorWrapper,
@@ -56,8 +60,6 @@ NUM_ROLLOUTS = 5
 NUM_ENVS = len(SCHEDULES)
 ACTION_DIM = 2
 TIMING_KEYS = ("model_train_time_s", "advantage_time_s", "wrapper_time_s")
-
-ActionFn = Callable[[int, int], np.ndarray]
 
 
 def box_env(mode: str, schedules: tuple[Schedule, ...] = SCHEDULES, **kwargs: Any) -> ToyVectorEnv:
@@ -160,36 +162,7 @@ def run(
 ) -> tuple[list[Record], list[dict[str, Any]]]:
     """Runs ``num_rollouts`` rollouts of ``actions_fn(step, n)``; returns what the test saw per
     rollout (the true next states included) and the ``info["pome"]`` dicts."""
-    same_step = wrapper.autoreset_mode == AutoresetMode.SAME_STEP
-    obs, _ = wrapper.reset(seed=0)
-    prev_done = np.zeros(wrapper.num_envs, dtype=bool)
-    records: list[Record] = []
-    results: list[dict[str, Any]] = []
-    step = 0
-    for _ in range(num_rollouts):
-        rec = Record()
-        for _t in range(wrapper.num_steps):
-            actions = actions_fn(step, wrapper.num_envs)
-            next_obs, rewards, terminated, truncated, info = wrapper.step(actions)
-            done = terminated | truncated
-            true_next = np.array(next_obs, dtype=np.float64, copy=True)
-            if same_step:
-                for i in np.flatnonzero(done):
-                    true_next[i] = info["final_obs"][i]
-                rec.valid.append(np.ones(wrapper.num_envs, dtype=bool))
-            else:
-                rec.valid.append(~prev_done)
-            rec.obs.append(np.asarray(obs))
-            rec.actions.append(np.array(actions, copy=True))
-            rec.rewards.append(np.asarray(rewards))
-            rec.terminated.append(np.asarray(terminated))
-            rec.truncated.append(np.asarray(truncated))
-            rec.next_obs.append(true_next)
-            prev_done = done
-            obs = next_obs
-            step += 1
-        records.append(rec)
-        results.append(info["pome"])
+    records, results, _ = record_rollouts(wrapper, num_rollouts, actions_fn)
     return records, results
 
 
@@ -248,14 +221,10 @@ def test_the_box_scenario_covers_every_case(mode: str) -> None:
     assert (~valid).any() if mode == "next_step" else valid.all()
     # The truncated final observation is not the reset observation, and V tells them apart.
     reset_offset = 2 if mode == "next_step" else 1
-    checked = 0
-    for a in arrays:
-        for t, i in zip(*np.nonzero(a["truncated"]), strict=True):
-            if t + reset_offset < NUM_STEPS:
-                reset_obs = a["obs"][t + reset_offset, i]
-                assert abs(value_np(a["next_obs"][t, i]) - value_np(reset_obs)) > 0.05
-                checked += 1
-    assert checked > 0
+    pairs = truncation_final_and_reset_obs(arrays, reset_offset)
+    assert pairs
+    for final_obs, reset_obs in pairs:
+        assert abs(value_np(final_obs) - value_np(reset_obs)) > 0.05
     # The action matters: the model's prediction moves by more than the tolerance when it
     # does not get the action, and every action component varies.
     actions = np.concatenate([a["actions"].reshape(-1, ACTION_DIM) for a in arrays])
@@ -331,18 +300,6 @@ def core_kwargs(model: nn.Module | None, target: str) -> dict[str, Any]:
         "target": target,
         "value_batch_size": 4,
     }
-
-
-def assert_infos_equal(a: dict[str, Any], b: dict[str, Any], skip: tuple[str, ...]) -> None:
-    assert list(a) == list(b)
-    for key in a:
-        if key in skip:
-            continue
-        if isinstance(a[key], np.ndarray):
-            assert a[key].dtype == b[key].dtype, key
-            assert np.array_equal(a[key], b[key], equal_nan=True), key
-        else:
-            assert a[key] == b[key] or (np.isnan(a[key]) and np.isnan(b[key])), key
 
 
 @pytest.mark.parametrize("mode", ["same_step_object", "next_step"])

@@ -16,17 +16,21 @@ different steps in different envs, in all three autoreset flavours the wrapper s
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
-from gymnasium.vector import AutoresetMode
 from torch import nn
 
 from tests.paper_reference import ARRAY_FIELDS, SCALAR_FIELDS, paper_quantities
 from tests.toy_envs import JUNK, MODES, Schedule, ToyVectorEnv
+from tests.wrappers.recording import (
+    Record,
+    RolloutRecorder,
+    record_rollouts,
+    truncation_final_and_reset_obs,
+)
 from wrappers import PomeVectorWrapper
 
 GAMMA = 0.9
@@ -102,31 +106,7 @@ class FixedDynamics(nn.Module):
         return obs * self.scale + a[:, None], obs.sum(-1) * 0.1 - a
 
 
-# -------------------------------------------------------------------- the rollout record
-@dataclass
-class Rollout:
-    """What the test itself saw during one rollout, shapes ``(num_steps, num_envs, ...)``."""
-
-    obs: list[np.ndarray] = field(default_factory=list)
-    actions: list[np.ndarray] = field(default_factory=list)
-    rewards: list[np.ndarray] = field(default_factory=list)
-    terminated: list[np.ndarray] = field(default_factory=list)
-    truncated: list[np.ndarray] = field(default_factory=list)
-    next_obs: list[np.ndarray] = field(default_factory=list)
-    valid: list[np.ndarray] = field(default_factory=list)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "obs": np.stack(self.obs).astype(np.float64),
-            "actions": np.stack(self.actions),
-            "rewards": np.stack(self.rewards).astype(np.float64),
-            "terminated": np.stack(self.terminated),
-            "truncated": np.stack(self.truncated),
-            "next_obs": np.stack(self.next_obs).astype(np.float64),
-            "valid": np.stack(self.valid),
-        }
-
-
+# ------------------------------------------------------------------------ the rollouts
 def make_wrapper(
     mode: str, value_fn: CountingValueFn | None = None, **kwargs: Any
 ) -> PomeVectorWrapper:
@@ -147,49 +127,16 @@ def run(
     wrapper: PomeVectorWrapper,
     num_rollouts: int,
     provide: Any = None,
-) -> tuple[list[Rollout], list[dict[str, Any]], list[dict[str, Any]]]:
-    """Runs ``num_rollouts`` rollouts; returns the test's records, the ``info["pome"]`` dicts and
-    every step's info. ``provide(obs)``, if given, is handed to ``provide_values`` each step."""
-    same_step = wrapper.autoreset_mode == AutoresetMode.SAME_STEP
-    obs, _ = wrapper.reset(seed=0)
-    prev_done = np.zeros(wrapper.num_envs, dtype=bool)
-    records: list[Rollout] = []
-    results: list[dict[str, Any]] = []
-    infos: list[dict[str, Any]] = []
-    step = 0
-    for _ in range(num_rollouts):
-        rec = Rollout()
-        for _t in range(wrapper.num_steps):
-            actions = toy_actions(step, wrapper.num_envs)
-            if provide is not None:
-                wrapper.provide_values(provide(obs))
-            next_obs, rewards, terminated, truncated, info = wrapper.step(actions)
-            done = terminated | truncated
-            true_next = np.array(next_obs, dtype=np.float64, copy=True)
-            if same_step:
-                for i in np.flatnonzero(done):
-                    true_next[i] = info["final_obs"][i]
-                rec.valid.append(np.ones(wrapper.num_envs, dtype=bool))
-            else:
-                rec.valid.append(~prev_done)
-            rec.obs.append(np.asarray(obs))
-            rec.actions.append(actions)
-            rec.rewards.append(np.asarray(rewards))
-            rec.terminated.append(np.asarray(terminated))
-            rec.truncated.append(np.asarray(truncated))
-            rec.next_obs.append(true_next)
-            prev_done = done
-            obs = next_obs
-            infos.append(info)
-            step += 1
-        records.append(rec)
-        results.append(infos[-1]["pome"])
-    return records, results, infos
+) -> tuple[list[Record], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Runs ``num_rollouts`` rollouts of :func:`toy_actions`; returns the test's records, the
+    ``info["pome"]`` dicts and every step's info. ``provide(obs)``, if given, is handed to
+    ``provide_values`` each step."""
+    return record_rollouts(wrapper, num_rollouts, toy_actions, provide)
 
 
 # ------------------------------------------------------------------------- the reference
 def reference(
-    rec: Rollout, gamma: float = GAMMA, gae_lambda: float = GAE_LAMBDA, alpha: float = ALPHA
+    rec: Record, gamma: float = GAMMA, gae_lambda: float = GAE_LAMBDA, alpha: float = ALPHA
 ) -> dict[str, Any]:
     """The paper's quantities for one rollout, in float64, straight from the equations."""
     return paper_quantities(
@@ -251,14 +198,10 @@ def test_the_scenario_covers_every_case(mode: str) -> None:
         assert valid.all()
     # The truncated final observation is not the reset observation, and V tells them apart.
     reset_offset = 2 if mode == "next_step" else 1  # where the reset observation shows
-    checked = 0
-    for a in arrays:
-        for t, i in zip(*np.nonzero(a["truncated"]), strict=True):
-            if t + reset_offset < NUM_STEPS:
-                reset_obs = a["obs"][t + reset_offset, i]
-                assert abs(value_np(a["next_obs"][t, i]) - value_np(reset_obs)) > 0.05
-                checked += 1
-    assert checked > 0
+    pairs = truncation_final_and_reset_obs(arrays, reset_offset)
+    assert pairs
+    for final_obs, reset_obs in pairs:
+        assert abs(value_np(final_obs) - value_np(reset_obs)) > 0.05
     # Clipping is active for some samples and inactive for others.
     clipped = unclipped = False
     for rec, result in zip(records, results, strict=True):
@@ -420,26 +363,12 @@ def test_reset_starts_a_new_rollout() -> None:
 
 def test_alpha_change_between_rollouts_is_used() -> None:
     wrapper = make_wrapper("same_step_object")
-    obs, _ = wrapper.reset()
-    step = 0
+    recorder = RolloutRecorder(wrapper, toy_actions)
+    recorder.reset()
     for alpha in (ALPHA, 0.0, 0.3):
         wrapper.alpha = alpha
-        rec = Rollout()
-        for _ in range(NUM_STEPS):
-            actions = toy_actions(step, NUM_ENVS)
-            next_obs, rewards, terminated, truncated, info = wrapper.step(actions)
-            true_next = np.array(next_obs, dtype=np.float64, copy=True)
-            for i in np.flatnonzero(terminated | truncated):
-                true_next[i] = info["final_obs"][i]
-            rec.obs.append(obs)
-            rec.actions.append(actions)
-            rec.rewards.append(rewards)
-            rec.terminated.append(terminated)
-            rec.truncated.append(truncated)
-            rec.next_obs.append(true_next)
-            rec.valid.append(np.ones(NUM_ENVS, dtype=bool))
-            obs = next_obs
-            step += 1
+        rec, infos = recorder.rollout()
+        result = infos[-1]["pome"]
         ref = reference(rec, alpha=alpha)
-        assert info["pome"]["alpha"] == alpha
-        assert_matches_reference(info["pome"], ref)
+        assert result["alpha"] == alpha
+        assert_matches_reference(result, ref)
