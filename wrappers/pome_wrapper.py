@@ -156,7 +156,8 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             need the fitted model), by :meth:`state_dict`, by :meth:`close` or by
             :meth:`wait_model_fit`: the same numbers, the fit hidden behind the learner's
             update and next rollout where a CPU core is free; ``"process"`` the same in a
-            worker process (:mod:`wrappers.process_fit`; the model must pickle), for models
+            worker process (:mod:`wrappers.process_fit`; the model must pickle, and the
+            device be the CPU), for models
             whose fit holds Python's GIL (an MLP's). Until it is joined, the
             rollout's ``info`` holds NaN as ``model_train_loss`` and ``model_train_time_s``;
             the join writes them into that same dict. Read the model from outside only after
@@ -208,6 +209,11 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         self.target = target
         self.value_batch_size = check_int("value_batch_size", value_batch_size)
         self.device = torch.device(device)
+        if model_fit == "process" and self.device.type != "cpu":
+            raise ValueError(
+                f"model_fit='process' trains the model in a worker process on the CPU, and the "
+                f"wrapper's device is {self.device.type}: use 'inline' or 'background'"
+            )
         self._init_settings(
             alpha=alpha, model_epochs=model_epochs, model_minibatches=model_minibatches,
             model_loss_coef=model_loss_coef, model_max_grad_norm=model_max_grad_norm,

@@ -288,6 +288,8 @@ def test_a_failing_fit_raises_at_the_join() -> None:
 def test_model_fit_is_checked() -> None:
     with pytest.raises(ValueError, match=r"model_fit.*process"):
         _wrapper("thread")
+    with pytest.raises(ValueError, match=r"model_fit='process'.*device is meta"):
+        _wrapper("process", device="meta")
 
 
 def test_background_fit_alone() -> None:

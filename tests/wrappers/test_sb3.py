@@ -293,6 +293,35 @@ def test_continuous_actions_with_vector_observations_are_supported() -> None:
     assert np.isfinite(pome.last_result.model_loss)
 
 
+@pytest.mark.parametrize("model_fit", ["background", "process"])
+def test_a_deferred_fit_gives_the_inline_numbers(model_fit: str) -> None:
+    """The fit beside SB3's ``train()`` and the next rollout: the same advantages in the
+    buffer, the same policy and model after ``learn``, the fit's loss logged a rollout later."""
+    runs = {}
+    for mode in ("inline", model_fit):
+        model = small_ppo(cartpole())
+        pome = PomeCallback(alpha=0.5, seed=3, model_fit=mode)
+        _, after = learn(model, pome, 4 * 128)
+        runs[mode] = (model, pome, after)
+    (model_a, pome_a, after_a), (model_b, pome_b, after_b) = runs["inline"], runs[model_fit]
+    assert len(after_a.advantages) == len(after_b.advantages) == 4
+    for a, b in zip(after_a.advantages, after_b.advantages, strict=True):
+        np.testing.assert_array_equal(a, b)
+    _assert_state_equal(pome_a.state_dict(), pome_b.state_dict())
+    _assert_state_equal(model_a.policy.state_dict(), model_b.policy.state_dict())
+    inline_losses = [logged["pome/model_train_loss"] for logged in after_a.logged]
+    deferred_losses = [logged["pome/model_train_loss"] for logged in after_b.logged]
+    assert np.isnan(deferred_losses[0]) and deferred_losses[1:] == inline_losses[:-1]
+    assert pome_b._fits is None  # learn's end joined the last fit and stopped its worker
+
+
+def test_a_process_fit_off_the_cpu_is_refused_when_learn_starts(monkeypatch: Any) -> None:
+    model = small_ppo(cartpole())
+    monkeypatch.setattr(model, "device", torch.device("meta"))
+    with pytest.raises(ValueError, match=r"model_fit='process'.*on meta"):
+        model.learn(64, callback=PomeCallback(model_fit="process"))
+
+
 # ------------------------------------------------------------------------- checkpoints
 def _assert_state_equal(a: Any, b: Any) -> None:
     if isinstance(a, dict):
@@ -413,6 +442,7 @@ def test_model_free_reproduces_sb3_with_vecnormalize_of_observations() -> None:
         ({"model_epochs": -1}, ValueError, "model_epochs"),
         ({"model_minibatches": 0}, ValueError, "model_minibatches"),
         ({"model_loss_coef": -1.0}, ValueError, "model_loss_coef"),
+        ({"model_fit": "thread"}, ValueError, "model_fit"),
     ],
 )
 def test_bad_arguments(kwargs: dict[str, Any], error: type[Exception], match: str) -> None:

@@ -15,11 +15,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
-from wrappers.choices import MODEL_OBJECTIVES
+from wrappers.background_fit import BackgroundFit, ModelFit
+from wrappers.choices import MODEL_FITS, MODEL_OBJECTIVES
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.models import default_dynamics_model, observation_scale
 from wrappers.pome_core import TARGETS, compute_pome
 from wrappers.pome_data import PomeResult, Rollout
+from wrappers.process_fit import ProcessFit
 from wrappers.recorder import RolloutRecorder
 from wrappers.sb3 import support
 from wrappers.validation import (
@@ -65,7 +67,10 @@ class PomeCallback(BaseCallback):
 
     After the advantages are written, the dynamics model is trained on the rollout
     (:class:`wrappers.DynamicsModelTrainer`, Adam on ``c_T·L_T + L_r``), so each rollout's
-    bonus comes from the model as it was before it saw that rollout.
+    bonus comes from the model as it was before it saw that rollout. With ``model_fit``
+    ``"background"`` (a thread) or ``"process"`` (a worker process) that fit runs beside SB3's
+    ``train()`` and the next rollout and is joined at the next rollout's end, before its
+    bonuses, at the end of ``learn`` and by :meth:`state_dict`: the same numbers.
 
     What ``V``, ``T̂`` and ``r̂`` see is what SB3's learner sees: the observations SB3 stores in
     its buffer (``s_t``), ``new_obs`` and ``infos[i]["terminal_observation"]`` (``s_{t+1}``),
@@ -123,6 +128,12 @@ class PomeCallback(BaseCallback):
             then passes its gradient to the hidden layer).
         seed: seeds the default model's initial weights and the model's minibatch shuffling;
             ``None`` takes the algorithm's ``seed``.
+        model_fit: one of :data:`~wrappers.choices.MODEL_FITS`: ``"inline"`` trains the
+            model at the rollout's end; ``"background"`` on a thread of its own (pays for the
+            convolutional models, whose kernels release Python's GIL, with a CPU core free);
+            ``"process"`` in a worker process (pays for the MLP models with a core free; CPU
+            only; the model must pickle). A deferred fit logs ``pome/model_train_loss`` of the
+            *previous* rollout's fit (joined at this rollout's end; NaN at the first).
         verbose: SB3's verbosity; 1 prints one line when training starts.
 
     ``progress_remaining`` is ``1 − num_timesteps / total_timesteps`` at the end of the
@@ -157,6 +168,7 @@ class PomeCallback(BaseCallback):
         clip_bonus: bool = True,
         model_objective: str = "paper",
         seed: int | None = None,
+        model_fit: str = "inline",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
@@ -174,6 +186,8 @@ class PomeCallback(BaseCallback):
         self.clip_bonus = check_bool("clip_bonus", clip_bonus)
         self.model_objective = check_choice("model_objective", model_objective, MODEL_OBJECTIVES)
         self.seed = seed
+        self.model_fit = check_choice("model_fit", model_fit, MODEL_FITS)
+        self._fits: BackgroundFit | ProcessFit | None = None
         self.dynamics_model: nn.Module | None = dynamics_model
         self.trainer: DynamicsModelTrainer | None = None
         self.last_result: PomeResult | None = None
@@ -191,6 +205,11 @@ class PomeCallback(BaseCallback):
         """Checks the algorithm, policy, env and spaces; builds the model on the first call."""
         algo = self.model
         support.check_supported(algo)
+        if self.model_fit == "process" and algo.device.type != "cpu":
+            raise ValueError(
+                f"PomeCallback(model_fit='process') trains the model in a worker process on the "
+                f"CPU, and this algorithm runs on {algo.device.type}: use 'inline' or 'background'"
+            )
         obs_space, action_space = algo.observation_space, algo.action_space
         self._vec_normalize = support.obs_normalizer(algo)
         if self._spaces is not None and self._spaces != (obs_space, action_space):
@@ -233,6 +252,7 @@ class PomeCallback(BaseCallback):
             raise RuntimeError(
                 f"PomeCallback recorded {recorder.t} of the rollout's {recorder.num_steps} steps"
             )
+        previous_fit = self.wait_model_fit()  # this rollout's bonuses need the fitted model
         rollout = self._rollout(buffer)
         progress = support.progress_remaining(algo)
         alpha = self._alpha_at(progress)
@@ -257,19 +277,51 @@ class PomeCallback(BaseCallback):
         self.rollouts += 1
 
         if self.trainer is not None:
-            started = time.perf_counter()
             self.trainer.lr = self._model_lr_at(progress)
-            result.model_train_loss = float(self.trainer.fit(rollout))
-            result.model_train_time_s = time.perf_counter() - started
-        self._log(result)
+            if self.model_fit == "inline":
+                started = time.perf_counter()
+                result.model_train_loss = float(self.trainer.fit(rollout))
+                result.model_train_time_s = time.perf_counter() - started
+            else:
+                self._submit_fit(rollout)
+        self._log(result, previous_fit)
         self._recorder = None
+
+    def _on_training_end(self) -> None:
+        """Joins the fit in flight and stops its thread or process (``learn`` starts them
+        again)."""
+        self.close_model_fit()
+
+    # ------------------------------------------------------------------ the deferred fit
+    def _submit_fit(self, rollout: Rollout) -> None:
+        assert self.trainer is not None
+        if self._fits is None:
+            self._fits = ProcessFit() if self.model_fit == "process" else BackgroundFit()
+        if isinstance(self._fits, ProcessFit):
+            self._fits.submit(self.trainer, rollout, {})  # serialised: a copy
+        else:
+            trainer, copy = self.trainer, rollout.clone()
+            self._fits.submit(lambda: trainer.fit(copy), {})
+
+    def wait_model_fit(self) -> ModelFit | None:
+        """Waits for the model's fit in flight (``model_fit`` ``"background"`` or
+        ``"process"``) and returns its loss and seconds; ``None`` when none is in flight. Call
+        it before reading the model or its optimizer from outside during ``learn``."""
+        return None if self._fits is None else self._fits.join()
+
+    def close_model_fit(self) -> None:
+        """Joins the fit in flight and stops its thread or process."""
+        fits, self._fits = self._fits, None
+        if fits is not None:
+            fits.close()
 
     # -------------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Any]:
         """The callback's state as plain data (loadable with ``torch.load(weights_only=True)``):
         the dynamics model, its optimizer, learning rate and shuffling generator
         (:meth:`wrappers.DynamicsModelTrainer.state_dict`), the number of rollouts seen, and
-        for reference the target and ``α``."""
+        for reference the target and ``α`` (after the fit in flight)."""
+        self.wait_model_fit()
         trainer = self.trainer.state_dict() if self.trainer is not None else self._pending_trainer
         return {
             "format": STATE_FORMAT,
@@ -289,6 +341,7 @@ class PomeCallback(BaseCallback):
         Raises:
             ValueError: not a state of this class and version, or of another target.
         """
+        self.wait_model_fit()
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise ValueError("not a PomeCallback state (no 'format': 'pome-sb3-callback')")
         if state.get("version") != STATE_VERSION:
@@ -387,10 +440,13 @@ class PomeCallback(BaseCallback):
             values = policy.predict_values(tensor)
         return values.detach().to("cpu", torch.float32).numpy().reshape(-1)
 
-    def _log(self, result: PomeResult) -> None:
+    def _log(self, result: PomeResult, previous_fit: ModelFit | None) -> None:
         record = self.logger.record
         for name, value in result.diagnostics().items():
             record(f"pome/{name}", value)
+        if self.model_fit != "inline":  # the previous rollout's fit, joined at this one's end
+            record("pome/model_train_loss",
+                   float("nan") if previous_fit is None else previous_fit.loss)
         drift = self.last_obs_norm_drift or {}
         record("pome/obs_norm_mean_shift", drift.get("mean_shift", float("nan")))
         record("pome/obs_norm_std_change", drift.get("std_change", float("nan")))
