@@ -94,10 +94,16 @@ def report(
         help="Also plot this column of the runs' metrics.csv (e.g. losses/entropy) over agent "
              "steps, per task and preset; repeatable.",
     ),
+    compare: list[str] = typer.Option(
+        None, "--compare", metavar="X:Y",
+        help="Also P(X > Y) of preset X over preset Y (besides each preset's over its env's "
+             "PPO), on the tasks both have; repeatable.",
+    ),
 ) -> None:
     """Final scores over seeds with bootstrap intervals (rliable), next to the paper's tables;
     win counts; IQM and P(improvement) across tasks; plots."""
     from pome_cli.experiments.report import write_report
 
-    result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [])
+    result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [],
+                          compare=compare or [])
     typer.echo(result.text)

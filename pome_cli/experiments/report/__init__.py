@@ -94,6 +94,7 @@ __all__ = [
     "paper_columns",
     "paper_table",
     "paper_win_counts",
+    "parse_comparisons",
     "read_bonus_size",
     "read_episodes",
     "relative_improvement",
@@ -120,13 +121,15 @@ class Report:
 
 
 def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None = None,
-                 seed: int | None = None, metrics: Sequence[str] = ()) -> Report:
+                 seed: int | None = None, metrics: Sequence[str] = (),
+                 compare: Sequence[str] = ()) -> Report:
     """Reads one or more sweep directories and computes the report (writes nothing).
 
     ``reps`` and ``seed`` of the bootstraps default to :data:`BOOTSTRAP_REPS` and
     :data:`BOOTSTRAP_SEED`. Without rliable, one warning on stderr and no intervals.
     ``metrics``: columns of the runs' ``metrics.csv`` to draw over agent steps; one that no
-    run logged is a :class:`UserError`.
+    run logged is a :class:`UserError`. ``compare``: ``"X:Y"`` pairs of presets whose
+    P(X > Y) the report adds (:func:`parse_comparisons`).
     """
     check_paper_choice(paper)
     dirs = as_dirs(sweep_dirs)
@@ -137,6 +140,7 @@ def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None
     if paper == "auto" and not any(e in paper_table("table1") for e in envs):
         columns = {}
     cells = build_cells(runs, order, columns)
+    comparisons = parse_comparisons(compare, order)
     plots = metric_plots(cells, runs, metrics)
     rly = load_rliable()
     if rly is None:
@@ -144,14 +148,37 @@ def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None
               f"{RLIABLE_HINT}", file=sys.stderr)
         intervals = None
     else:
-        intervals = compute_intervals(rly, cells, order, reps=reps, seed=seed)
+        intervals = compute_intervals(rly, cells, order, reps=reps, seed=seed,
+                                      comparisons=comparisons)
     return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns,
                   intervals, plots)
 
 
+def parse_comparisons(compare: Sequence[str], presets: Sequence[str]) -> list[tuple[str, str]]:
+    """``"X:Y"`` strings as ``(X, Y)`` pairs of two different presets of the report.
+
+    Raises:
+        UserError: one is not ``X:Y``, names a preset not in the report, or the same twice.
+    """
+    pairs = []
+    for item in compare:
+        x, sep, y = (part.strip() for part in item.partition(":"))
+        if not sep or not x or not y:
+            raise UserError(f"--compare {item!r}: expected X:Y, two presets of the report "
+                            f"(e.g. {':'.join(list(presets)[:2]) or 'mujoco-pome:mujoco-ppo'})")
+        unknown = [p for p in (x, y) if p not in presets]
+        if unknown:
+            raise UserError(f"--compare {item}: no run of {', '.join(unknown)} in the report; "
+                            f"its presets are {', '.join(presets)}")
+        if x == y:
+            raise UserError(f"--compare {item}: X and Y are the same preset")
+        pairs.append((x, y))
+    return pairs
+
+
 def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None = None,
                  reps: int | None = None, seed: int | None = None,
-                 metrics: Sequence[str] = ()) -> Report:
+                 metrics: Sequence[str] = (), compare: Sequence[str] = ()) -> Report:
     """``pome report``: writes report.md, report.csv, aggregates.csv (with rliable) and the
     plots (``metrics``: also one of each of these logged columns); returns the report.
 
@@ -163,7 +190,7 @@ def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None
     dirs = as_dirs(sweep_dirs)
     if out is None and len(dirs) > 1:
         raise UserError("a report of several directories needs --out (where report.md goes)")
-    report = build_report(dirs, paper, reps=reps, seed=seed, metrics=metrics)
+    report = build_report(dirs, paper, reps=reps, seed=seed, metrics=metrics, compare=compare)
     out = Path(out) if out is not None else dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(report.cells, out, report.intervals, report.metrics)

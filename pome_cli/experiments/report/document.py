@@ -92,8 +92,9 @@ def interval_section(intervals: Intervals | None) -> list[str]:
         lines.append("No preset has a baseline with finished seeds on a common task.")
         return lines
     lines += [
-        "P(X > Y): the probability that a run of X scores above a run of its env's baseline "
-        "Y on a task (ties count ½), averaged over the tasks where both have finished seeds; "
+        "P(X > Y): the probability that a run of X scores above a run of Y, its env's baseline "
+        "or a preset named by `--compare X:Y`, on a task (ties count ½), averaged over the "
+        "tasks where both have finished seeds; "
         "each uses its first *k* finished seeds by seed number, *k* its fewest over those "
         "tasks (*seeds per task*); the interval is from a stratified bootstrap resampling "
         "X's and Y's runs independently within each task (none with one seed each).",

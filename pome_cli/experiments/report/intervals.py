@@ -188,9 +188,11 @@ def normalizations(cells: list[Cell]) -> dict[str, Normalization]:
 
 # ---------------------------------------------------------------------------- compute
 def compute_intervals(rly: Rliable, cells: list[Cell], order: Sequence[str] = (), *,
-                      reps: int | None = None, seed: int | None = None) -> Intervals:
+                      reps: int | None = None, seed: int | None = None,
+                      comparisons: Sequence[tuple[str, str]] = ()) -> Intervals:
     """Every interval estimate of the report's cells (see the module); presets in ``order``
-    (the report's), any others after them."""
+    (the report's), any others after them. ``comparisons``: ``(X, Y)`` pairs of presets whose
+    P(X > Y) is estimated besides each preset's over its env's baseline."""
     reps = BOOTSTRAP_REPS if reps is None else reps
     seed = BOOTSTRAP_SEED if seed is None else seed
     rank = {p: i for i, p in enumerate(order)}
@@ -230,20 +232,25 @@ def compute_intervals(rly: Rliable, cells: list[Cell], order: Sequence[str] = ()
                                                            strict=True)]
         out.profile = performance_profiles(rly, selections, norms, reps, seed)
         out.curve = iqm_curves(rly, selections, norms, reps, seed)
-    out.improvements = improvements(rly, by_preset, by_task, reps, seed)
+    out.improvements = improvements(rly, by_preset, by_task, reps, seed, comparisons)
     return out
 
 
 def improvements(rly: Rliable, cells: list[Cell], by_task: dict[str, dict[str, Cell]],
-                 reps: int, seed: int) -> list[Improvement]:
-    """P(X > Y) of each preset X over its baseline Y, on the tasks where both have finished
-    seeds, with its independent stratified bootstrap CI."""
+                 reps: int, seed: int, comparisons: Sequence[tuple[str, str]] = ()
+                 ) -> list[Improvement]:
+    """P(X > Y) of each preset X over its baseline Y, and of each pair in ``comparisons``, on
+    the tasks where both have finished seeds, with its independent stratified bootstrap
+    CI."""
     pairs = list(dict.fromkeys((c.preset, c.baseline) for c in cells if c.baseline))
+    chosen = set(comparisons)
+    pairs += [pair for pair in dict.fromkeys(comparisons) if pair not in pairs]
     out = []
     for preset, baseline in pairs:
         tasks = [t for t in env_order(set(by_task))
                  if preset in by_task[t] and baseline in by_task[t]
-                 and by_task[t][preset].baseline == baseline]
+                 and ((preset, baseline) in chosen
+                      or by_task[t][preset].baseline == baseline)]
         if not tasks:
             continue
         x = select(preset, {t: by_task[t][preset] for t in tasks}, tasks)

@@ -156,7 +156,7 @@ def improvement_table(intervals: Intervals) -> str:
              interval(i.estimate, NORMALIZED_DIGITS), task_cell(i.x.tasks),
              f"{i.x.k} / {i.y.k}"]
             for i in intervals.improvements]
-    return _table(["X", "Y (baseline)", "P(X > Y)", "95% CI", "tasks", "seeds per task (X / Y)"],
+    return _table(["X", "Y", "P(X > Y)", "95% CI", "tasks", "seeds per task (X / Y)"],
                   rows)
 
 

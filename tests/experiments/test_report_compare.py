@@ -1,0 +1,68 @@
+"""``pome report --compare X:Y``: P(X > Y) of two chosen presets besides each preset's over
+its env's baseline, against a hand count, in report.md; a malformed pair or an unknown preset
+refused in one line, with nothing written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pome_cli.experiments.report import build_report
+from pome_cli.experiments.report import intervals as iv
+from tests.experiments.test_report_metric import make_run
+from tests.helpers import pome_in_process
+
+
+@pytest.fixture(autouse=True)
+def few_reps(monkeypatch) -> None:
+    monkeypatch.setattr(iv, "BOOTSTRAP_REPS", 50)
+
+
+@pytest.fixture
+def runs(tmp_path) -> Path:
+    """One task; a seed's games score 10 + seed + i for rows i = 0…3, so its final score is
+    11.5 + seed: PPO 12.5 and 13.5 (seeds 1, 2), POME 12.5, 13.5 and 14.5 (seeds 1–3)."""
+    root = tmp_path / "runs"
+    for preset, seeds in (("cartpole-ppo", (1, 2)), ("cartpole-pome", (1, 2, 3))):
+        for seed in seeds:
+            make_run(root, preset, "CartPole-v1", seed, {"losses/entropy": [0.5] * 4})
+    return root
+
+
+def test_a_chosen_pair_is_estimated_besides_the_baseline(runs) -> None:
+    report = build_report(runs, compare=["cartpole-ppo:cartpole-pome"])
+    assert report.intervals is not None
+    got = {(i.preset, i.baseline): i.estimate.point for i in report.intervals.improvements}
+    # POME over PPO, the 6 pairs of runs: 12.5 ties 12.5 (½) and loses to 13.5; 13.5 beats
+    # 12.5 and ties 13.5; 14.5 beats both: 4 of 6. PPO over POME: the other 2 of 6.
+    assert got == {("cartpole-pome", "cartpole-ppo"): pytest.approx(4 / 6),
+                   ("cartpole-ppo", "cartpole-pome"): pytest.approx(2 / 6)}
+    assert build_report(runs).intervals.improvements[0].baseline == "cartpole-ppo"
+    assert len(build_report(runs).intervals.improvements) == 1  # no pair asked for: none added
+
+
+def test_the_pair_is_in_report_md(runs, tmp_path) -> None:
+    out = tmp_path / "report"
+    code, _, err = pome_in_process("report", str(runs), "--out", str(out),
+                                   "--compare", "cartpole-ppo:cartpole-pome")
+    assert code == 0, err
+    md = (out / "report.md").read_text()
+    assert "| cartpole-ppo | cartpole-pome | 0.333 |" in md
+    assert "| cartpole-pome | cartpole-ppo | 0.667 |" in md
+
+
+@pytest.mark.parametrize(("pair", "expected"), [
+    ("cartpole-pome", "--compare 'cartpole-pome': expected X:Y"),
+    ("cartpole-pome:", "--compare 'cartpole-pome:': expected X:Y"),
+    ("cartpole-pome:mujoco-ppo", "--compare cartpole-pome:mujoco-ppo: no run of mujoco-ppo "
+                                 "in the report; its presets are cartpole-ppo, cartpole-pome"),
+    ("cartpole-pome:cartpole-pome", "--compare cartpole-pome:cartpole-pome: X and Y are the "
+                                    "same preset"),
+])
+def test_a_bad_pair_is_one_line_and_nothing_written(runs, tmp_path, pair, expected) -> None:
+    out = tmp_path / "report"
+    code, _, err = pome_in_process("report", str(runs), "--out", str(out), "--compare", pair)
+    (line,) = err.strip().splitlines()
+    assert code == 2 and line.startswith("error: " + expected), line
+    assert not out.exists()
