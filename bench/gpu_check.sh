@@ -17,7 +17,10 @@
 #               logs must say `device cuda`);
 #   throughput  bench/throughput.py --device cuda: atari-ppo, atari-nondecay and SB3 PPO on
 #               Breakout, 2 alternated repeats; then both presets with compile=reduce-overhead
-#               (the warm-up iterations hold the compilation), 1 repeat, without SB3.
+#               (the warm-up iterations hold the compilation), 1 repeat, without SB3;
+#   model-fit   (not in the default STAGES: STAGES=model-fit) bench/throughput.py --device cuda:
+#               atari-ppo, atari-nondecay with model_fit=inline and =background (the dynamics
+#               model's fit beside the update on the GPU), 2 alternated repeats, without SB3.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 RESULTS="${OUT:-bench/gpu_check_out}"
@@ -84,8 +87,15 @@ if torch.cuda.is_available() else '')" | tee "$RESULTS/torch.txt"
         --json "$RESULTS/throughput_cuda_compiled.json" \
         --markdown "$RESULTS/throughput_cuda_compiled.md"
       ;;
+    model-fit)
+      stage model-fit 330 $PY bench/throughput.py --device cuda --suites atari \
+        --presets atari-ppo,atari-nondecay+model_fit=inline,atari-nondecay+model_fit=background \
+        --repeats 2 --iterations 5 --warmup 1 --no-sb3 --no-roofline \
+        --json "$RESULTS/throughput_cuda_model_fit.json" \
+        --markdown "$RESULTS/throughput_cuda_model_fit.md"
+      ;;
     *)
-      echo "unknown stage $s (setup, tests, cli, throughput)" | tee -a "$STATUS"
+      echo "unknown stage $s (setup, tests, cli, throughput, model-fit)" | tee -a "$STATUS"
       ;;
   esac
 done
