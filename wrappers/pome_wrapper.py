@@ -156,8 +156,9 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             need the fitted model), by :meth:`state_dict`, by :meth:`close` or by
             :meth:`wait_model_fit`: the same numbers, the fit hidden behind the learner's
             update and next rollout where a CPU core is free; ``"process"`` the same in a
-            worker process (:mod:`wrappers.process_fit`; the model must pickle, and the
-            device be the CPU), for models
+            worker process (:mod:`wrappers.process_fit`; the model must pickle, the device
+            be the CPU, and a script keep its entry point under ``if __name__ ==
+            "__main__":``), for models
             whose fit holds Python's GIL (an MLP's). Until it is joined, the
             rollout's ``info`` holds NaN as ``model_train_loss`` and ``model_train_time_s``;
             the join writes them into that same dict. Read the model from outside only after

@@ -22,6 +22,11 @@ Messages are plain data serialised with :func:`torch.save` and read back with
 ``torch.load(weights_only=True)``. Only the model's module is pickled, once, from this process
 to its own worker when the worker is built.
 
+The worker is started with ``spawn``, as torch's ``DataLoader`` workers can be: it imports the
+caller's main module again (without running its ``if __name__ == "__main__":`` block), so a
+script that uses ``model_fit="process"`` keeps its entry point under that guard, and the
+model's class must be importable (defined at a module's top level).
+
 Example:
 
     >>> import torch
