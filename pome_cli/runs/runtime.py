@@ -108,7 +108,7 @@ def resolve_model_fit(
     which holds the GIL, so the two threads take turns, and it pays in a process of its own
     (``process``). Measured on 2 cores (docs/performance.md): MinAtar inline 0.55 × PPO,
     background 0.79 ×, process 0.81 × (background 0.80 × in that run); MuJoCo inline 0.77 ×,
-    background 0.65 ×, process 1.00 × (inline 0.81 × in that run); CartPole inline 0.66 ×,
+    background 0.65 ×, process 0.93–1.00 × (inline 0.71–0.81 × in those runs); CartPole inline 0.66 ×,
     process 0.70 ×; Atari with 2 threads inline 0.73 ×, background 0.70 ×. ``auto`` is
     ``background`` for a convolutional model and ``process`` for an MLP model where a core is
     free, else ``inline``. A mode asked for that would not pay runs inline with the notice, as does
