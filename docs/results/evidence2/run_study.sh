@@ -43,7 +43,9 @@ STUDY_GROUPS=(
   "mujoco  mujoco-decay-falls   mujoco-decay    $FALLS          10"
   "mujoco  mujoco-pome-falls    mujoco-pome     $FALLS          10"
   "mujoco  mujoco-clean-critic  $CLEAN          $FALLS          10"
-  "mujoco  mujoco-halfcheetah   mujoco-ppo,mujoco-pome,mujoco-decay HalfCheetah-v4 15"
+  # HalfCheetah's mujoco-ppo and mujoco-pome runs are committed (from the sweep
+  # mujoco-halfcheetah, at the same commit); its mujoco-decay runs have a sweep of their own
+  "mujoco  mujoco-halfcheetah-decay mujoco-decay HalfCheetah-v4  5"
   # the same-machine control of the MinAtar comparison: PPO and constant-α POME rerun here
   "minatar-control minatar-control minatar-ppo,minatar-pome $MINATAR 50"
 )
