@@ -54,18 +54,18 @@ def worker_train(preset: str, env: str, iterations: int, warmup: int, device: st
     # The last rollout and PPO-update arguments (references, not copies: no cost in the loop).
     last: dict[str, Any] = {}
     wrapper, update = trainer.envs.pome, trainer.ppo_update
-    train_model = wrapper._train_model
+    make_rollout = wrapper._rollout  # every model_fit mode builds its rollout here
 
-    def keep_rollout(rollout: Any) -> float:
-        last["rollout"] = rollout
-        return train_model(rollout)
+    def keep_rollout() -> Any:
+        last["rollout"] = rollout = make_rollout()
+        return rollout
 
     def keep_update(*args: Any, **kwargs: Any) -> Any:
         last["update"] = (args, kwargs)
         return update(*args, **kwargs)
 
     if roofline:
-        wrapper._train_model, trainer.ppo_update = keep_rollout, keep_update
+        wrapper._rollout, trainer.ppo_update = keep_rollout, keep_update
     with tempfile.TemporaryDirectory() as tmp:
         logger = RunLogger(Path(tmp), config={}, run_name="bench", tensorboard=False)
         trainer.train(Path(tmp), logger, max_iterations=warmup)

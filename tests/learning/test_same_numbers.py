@@ -12,13 +12,18 @@ import pytest
 from pome_cli.runs.runtime import cpu_cores
 from tests.same_numbers import RUNS, environment, frozen, run
 
+CONV = ("atari", "minatar")
+"""The families with a convolutional dynamics model (``auto`` fits it on a thread)."""
+
 CASES = [
     *((family, "inline") for family in sorted(RUNS)),
     # on a thread only the convolutional models (else the learner fits inline: see
     # tests/wrappers/test_background_fit.py for the MLP model's fit on a thread)
     ("atari", "background"),
     ("minatar", "background"),
-    *((family, "process") for family in sorted(RUNS)),
+    # in a process: the MLP families (auto's choice there) by default, the others with -m slow
+    *(pytest.param(family, "process", marks=[pytest.mark.slow] if family in CONV else [])
+      for family in sorted(RUNS)),
 ]
 
 
