@@ -85,6 +85,13 @@ class BackgroundFit:
         self._info = info
         self._future = self._executor.submit(_timed, fit)
 
+    def fit(self, trainer: Any, rollout: Any, info: dict[str, Any]) -> None:
+        """Starts ``trainer.fit`` of a copy of ``rollout`` (a
+        :class:`~wrappers.pome_data.Rollout`: the caller may refill its buffers meanwhile), as
+        :meth:`submit`; the same call as :meth:`wrappers.process_fit.ProcessFit.fit`."""
+        copy = rollout.clone()
+        self.submit(lambda: trainer.fit(copy), info)
+
     def join(self) -> ModelFit | None:
         """Waits for the fit in flight and returns its result (``None``: none in flight)."""
         future, info = self._future, self._info

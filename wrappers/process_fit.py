@@ -5,7 +5,7 @@ mostly per-operator overhead, which holds it, so a fit on a thread and the learn
 turns. :class:`ProcessFit` runs the fit in a worker process instead, with an interpreter of
 its own.
 
-Each :meth:`ProcessFit.submit` sends the worker three things:
+Each :meth:`ProcessFit.fit` sends the worker three things:
 
 - the trainer's whole state: the model's weights, Adam's moments, the learning rate and the
   shuffling generator;
@@ -43,7 +43,7 @@ Example:
     ...     values=torch.zeros(k, n), valid=torch.ones(k, n))
     >>> fits = ProcessFit()
     >>> info = {}
-    >>> fits.submit(trainer, rollout, info)
+    >>> fits.fit(trainer, rollout, info)
     >>> result = fits.join()
     >>> result.loss == info["model_train_loss"] > 0
     True
@@ -80,11 +80,11 @@ SETTINGS = ("epochs", "minibatches", "loss_coef", "max_grad_norm", "autocast_dty
 
 class ProcessFit:
     """One fit of the dynamics model at a time, in a worker process (started on the first
-    :meth:`submit`, with ``spawn``).
+    :meth:`fit`, with ``spawn``).
 
-    :meth:`submit` starts a fit; :meth:`join` waits for it, loads the fitted state into the
-    trainer given to :meth:`submit`, writes its loss and seconds into the info dict given to
-    :meth:`submit` (``model_train_loss``, ``model_train_time_s``) and returns them.
+    :meth:`fit` starts a fit; :meth:`join` waits for it, loads the fitted state into the
+    trainer given to :meth:`fit`, writes its loss and seconds into the info dict given to
+    :meth:`fit` (``model_train_loss``, ``model_train_time_s``) and returns them.
 
     A fit that raises in the worker is raised again by :meth:`join` when the exception can be
     pickled, else as a :class:`RuntimeError` that carries the worker's traceback. A worker
@@ -94,7 +94,7 @@ class ProcessFit:
 
     Args:
         threads: the worker's torch intra-op threads; ``None``: this process's count at the
-            first :meth:`submit`.
+            first :meth:`fit`.
     """
 
     def __init__(self, *, threads: int | None = None) -> None:
@@ -114,7 +114,7 @@ class ProcessFit:
         """The worker's process id (``None`` before the first fit and after :meth:`close`)."""
         return None if self._process is None else self._process.pid
 
-    def submit(
+    def fit(
         self, trainer: DynamicsModelTrainer, rollout: Rollout, info: dict[str, Any]
     ) -> None:
         """Sends the trainer's state and the rollout to the worker, which fits a copy of the

@@ -137,11 +137,7 @@ class WrapperState:
         info["model_train_loss"] = info["model_train_time_s"] = float("nan")
         if self.trainer is None:
             return
-        if isinstance(self._fits, ProcessFit):
-            self._fits.submit(self.trainer, rollout, info)  # serialised: a copy
-            return
-        copy = rollout.clone()
-        self._fits.submit(lambda: self._train_model(copy), info)
+        self._fits.fit(self.trainer, rollout, info)  # on a copy of the rollout
 
     def wait_model_fit(self) -> ModelFit | None:
         """Waits for the model's fit in flight (``"background"`` or ``"process"``), fills its

@@ -228,7 +228,7 @@ def test_a_model_that_cannot_be_pickled_is_refused_by_the_process_fit() -> None:
                       terminated=torch.zeros(2, 1), truncated=torch.zeros(2, 1),
                       valid=torch.ones(2, 1), values=torch.zeros(2, 1))
     with pytest.raises(TypeError, match="cannot be pickled"):
-        fits.submit(DynamicsModelTrainer(Local()), rollout, {})
+        fits.fit(DynamicsModelTrainer(Local()), rollout, {})
     assert not fits.in_flight and fits.pid is None
     fits.close()
 

@@ -297,11 +297,7 @@ class PomeCallback(BaseCallback):
         assert self.trainer is not None
         if self._fits is None:
             self._fits = ProcessFit() if self.model_fit == "process" else BackgroundFit()
-        if isinstance(self._fits, ProcessFit):
-            self._fits.submit(self.trainer, rollout, {})  # serialised: a copy
-        else:
-            trainer, copy = self.trainer, rollout.clone()
-            self._fits.submit(lambda: trainer.fit(copy), {})
+        self._fits.fit(self.trainer, rollout, {})  # on a copy of the rollout
 
     def wait_model_fit(self) -> ModelFit | None:
         """Waits for the model's fit in flight (``model_fit`` ``"background"`` or
