@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -36,7 +37,6 @@ def cartpole_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return run_dir
 
 
-
 @pytest.fixture
 def one_thread() -> Iterator[None]:
     """One torch intra-op thread, restored after the test: tiny networks (SB3's, the toy
@@ -48,3 +48,10 @@ def one_thread() -> Iterator[None]:
     finally:
         torch.set_num_threads(threads)
 
+
+
+@pytest.fixture
+def sb3_logs_in_tmp_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SB3's default logger makes a folder under the system's temporary directory at every
+    ``learn``; during the test, the temporary directory is the test's own ``tmp_path``."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))

@@ -86,6 +86,7 @@ def test_the_core_snippet_records_the_true_next_observation() -> None:
     namespace["envs"].close()
 
 
+@pytest.mark.usefixtures("sb3_logs_in_tmp_path")
 def test_the_sb3_snippet_runs_one_rollout() -> None:
     pytest.importorskip("stable_baselines3")
     code = _snippets()[2].replace("100_000", "256").replace("verbose=1", "verbose=0")
@@ -93,6 +94,7 @@ def test_the_sb3_snippet_runs_one_rollout() -> None:
     assert _run(code)["model"].num_timesteps >= 256
 
 
+@pytest.mark.usefixtures("sb3_logs_in_tmp_path")
 @pytest.mark.slow
 @pytest.mark.timeout(generous(1800))
 def test_the_sb3_snippet_runs_as_pasted() -> None:
@@ -101,6 +103,7 @@ def test_the_sb3_snippet_runs_as_pasted() -> None:
 
 
 # ------------------------------------------------------------- the README's SB3 recipe
+@pytest.mark.usefixtures("sb3_logs_in_tmp_path")
 def test_the_readme_sb3_recipe_prints_pome_metrics(capsys: pytest.CaptureFixture[str]) -> None:
     """The recipe as the README writes it, on a budget of one rollout: SB3's console log
     shows the callback's ``pome/*`` values."""

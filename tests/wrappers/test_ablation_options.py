@@ -276,6 +276,7 @@ def test_a_misspelt_objective_is_one_line() -> None:
 
 
 # ------------------------------------------------------------------- the SB3 callback
+@pytest.mark.usefixtures("sb3_logs_in_tmp_path")
 def test_the_sb3_callback_takes_both_options() -> None:
     sb3 = pytest.importorskip("stable_baselines3")
     from wrappers.sb3 import PomeCallback

@@ -193,6 +193,7 @@ class ForcedEvery4th(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+@pytest.mark.usefixtures("sb3_logs_in_tmp_path")
 def test_the_sb3_callback_reads_forced_steps_from_the_infos() -> None:
     pytest.importorskip("stable_baselines3")
     from stable_baselines3 import PPO

@@ -51,7 +51,7 @@ POME_KEYS = (
 
 
 # Small SB3 nets are fastest on one thread (tests/conftest.py).
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("one_thread", "sb3_logs_in_tmp_path")
 
 
 class Capture(BaseCallback):

@@ -32,7 +32,7 @@ Stats = tuple[np.ndarray, np.ndarray]
 
 
 # Small SB3 nets are fastest on one thread (tests/conftest.py).
-pytestmark = pytest.mark.usefixtures("one_thread")
+pytestmark = pytest.mark.usefixtures("one_thread", "sb3_logs_in_tmp_path")
 
 
 class RawFinals(VecEnvWrapper):
