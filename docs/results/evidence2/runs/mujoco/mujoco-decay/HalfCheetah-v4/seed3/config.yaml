@@ -1,0 +1,65 @@
+description: POME on MuJoCo, α 0.1 → 0 linearly (ppo2's MuJoCo settings, 1M steps)
+seed: 3
+device: cpu
+torch_threads: 1
+track: false
+wandb_project: pome
+wandb_entity: null
+checkpoint_every: 25
+precision: fp32
+channels_last: true
+compile: auto
+host_rollout: true
+allow_family_mismatch: false
+env:
+  id: HalfCheetah-v4
+  num_envs: 1
+  num_threads: 1
+  frame_skip: 4
+  frame_stack: 4
+  noop_max: 30
+  max_episode_frames: null
+  repeat_action_probability: 0.0
+  clip_rewards: true
+  life_loss_terminal: true
+  fire_on_life_loss: false
+  max_episode_steps: null
+  vectorization: sync
+  normalize_obs: true
+  normalize_reward: true
+  obs_clip: 10.0
+  reward_clip: 10.0
+ppo:
+  total_timesteps: 1000000
+  num_steps: 2048
+  update_epochs: 10
+  num_minibatches: 32
+  gamma: 0.99
+  gae_lambda: 0.95
+  learning_rate: 0.0003
+  anneal_lr: true
+  adam_eps: 1.0e-05
+  clip_coef: 0.2
+  clip_schedule: constant
+  clip_vloss: true
+  half_value_loss: true
+  ent_coef: 0.0
+  vf_coef: 0.5
+  kl_coef: 0.0
+  max_grad_norm: 0.5
+  norm_adv: true
+  target_kl: null
+pome:
+  target: pome
+  alpha: 0.1
+  alpha_schedule: linear
+  clip_bonus: true
+  model_lr: null
+  model_epochs: 10
+  model_minibatches: 32
+  model_loss_coef: 2.0
+  model_max_grad_norm: 0.5
+  frame_prediction: newest
+  model_objective: paper
+  critic_target: paper
+# derived: batch_size=2048 minibatch_size=64 num_iterations=488 planned_timesteps=999424
