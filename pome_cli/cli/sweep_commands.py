@@ -99,11 +99,21 @@ def report(
         help="Also P(X > Y) of preset X over preset Y (besides each preset's over its env's "
              "PPO), on the tasks both have; repeatable.",
     ),
+    presets: str | None = typer.Option(
+        None, "--presets", metavar="A,B,...",
+        help="Only these presets' runs (comma-separated; default: every preset in DIR), so "
+             "that the aggregates span the tasks these presets share.",
+    ),
 ) -> None:
     """Final scores over seeds with bootstrap intervals (rliable), next to the paper's tables;
     win counts; IQM and P(improvement) across tasks; plots."""
     from pome_cli.experiments.report import write_report
 
+    chosen = [p.strip() for p in presets.split(",") if p.strip()] if presets is not None else []
+    if presets is not None and not chosen:
+        from pome_cli.runs.errors import UserError
+
+        raise UserError(f"--presets {presets!r}: expected preset names, comma-separated")
     result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [],
-                          compare=compare or [])
+                          compare=compare or [], presets=chosen)
     typer.echo(result.text)

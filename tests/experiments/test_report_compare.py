@@ -1,6 +1,7 @@
 """``pome report --compare X:Y``: P(X > Y) of two chosen presets besides each preset's over
 its env's baseline, against a hand count, in report.md; a malformed pair or an unknown preset
-refused in one line, with nothing written."""
+refused in one line, with nothing written. ``--presets``: the report of the chosen presets
+only, its aggregates on the tasks they share."""
 
 from __future__ import annotations
 
@@ -65,4 +66,37 @@ def test_a_bad_pair_is_one_line_and_nothing_written(runs, tmp_path, pair, expect
     code, _, err = pome_in_process("report", str(runs), "--out", str(out), "--compare", pair)
     (line,) = err.strip().splitlines()
     assert code == 2 and line.startswith("error: " + expected), line
+    assert not out.exists()
+
+
+def test_presets_keeps_the_chosen_ones(runs, tmp_path) -> None:
+    """A third preset with a run on a second task only: the aggregates span the one task
+    every preset has, unless it is left out with ``presets``."""
+    # The third preset, a variant named by its folder; final scores 11.5 + seed spread.
+    clean = make_run(tmp_path / "other", "cartpole-pome", "Acrobot-v1", 3,
+                     {"losses/entropy": [0.5] * 4})
+    (runs / "cartpole-pome-clean" / "Acrobot-v1").mkdir(parents=True)
+    clean.rename(runs / "cartpole-pome-clean" / "Acrobot-v1" / "seed3")
+    make_run(runs, "cartpole-ppo", "Acrobot-v1", 1, {"losses/entropy": [0.5] * 4})
+    make_run(runs, "cartpole-pome", "Acrobot-v1", 2, {"losses/entropy": [0.5] * 4})
+    every = build_report(runs)
+    chosen = build_report(runs, presets=["cartpole-ppo", "cartpole-pome"])
+    assert {r.preset for r in chosen.runs} == {"cartpole-ppo", "cartpole-pome"}
+    assert {c.preset for c in chosen.cells} == {"cartpole-ppo", "cartpole-pome"}
+    assert every.intervals is not None and chosen.intervals is not None
+    assert every.intervals.tasks == ("Acrobot-v1",)
+    assert set(chosen.intervals.tasks) == {"Acrobot-v1", "CartPole-v1"}
+
+
+@pytest.mark.parametrize(("presets", "expected"), [
+    ("cartpole-ppo,mujoco-ppo", "--presets: no run of mujoco-ppo in the report's directories; "
+                                "their presets are cartpole-ppo, cartpole-pome"),
+    (",", "--presets ',': expected preset names, comma-separated"),
+])
+def test_an_unknown_preset_is_one_line_and_nothing_written(runs, tmp_path, presets,
+                                                           expected) -> None:
+    out = tmp_path / "report"
+    code, _, err = pome_in_process("report", str(runs), "--out", str(out), "--presets", presets)
+    (line,) = err.strip().splitlines()
+    assert code == 2 and line == "error: " + expected, line
     assert not out.exists()

@@ -98,6 +98,7 @@ __all__ = [
     "read_bonus_size",
     "read_episodes",
     "relative_improvement",
+    "select_presets",
     "win_counts",
     "write_report",
 ]
@@ -122,18 +123,19 @@ class Report:
 
 def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None = None,
                  seed: int | None = None, metrics: Sequence[str] = (),
-                 compare: Sequence[str] = ()) -> Report:
+                 compare: Sequence[str] = (), presets: Sequence[str] = ()) -> Report:
     """Reads one or more sweep directories and computes the report (writes nothing).
 
     ``reps`` and ``seed`` of the bootstraps default to :data:`BOOTSTRAP_REPS` and
     :data:`BOOTSTRAP_SEED`. Without rliable, one warning on stderr and no intervals.
     ``metrics``: columns of the runs' ``metrics.csv`` to draw over agent steps; one that no
     run logged is a :class:`UserError`. ``compare``: ``"X:Y"`` pairs of presets whose
-    P(X > Y) the report adds (:func:`parse_comparisons`).
+    P(X > Y) the report adds (:func:`parse_comparisons`). ``presets``: only these presets'
+    runs are reported (:func:`select_presets`; empty: all).
     """
     check_paper_choice(paper)
     dirs = as_dirs(sweep_dirs)
-    runs, order = combined_runs(dirs)
+    runs, order = select_presets(*combined_runs(dirs), presets)
     refuse_gameless(runs, dirs)
     envs = env_order({r.env for r in runs})
     columns = paper_columns(paper, order)
@@ -152,6 +154,25 @@ def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None
                                       comparisons=comparisons)
     return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns,
                   intervals, plots)
+
+
+def select_presets(
+    runs: list[RunData], order: list[str], presets: Sequence[str]
+) -> tuple[list[RunData], list[str]]:
+    """The runs of the chosen presets and their order in the report (``presets`` empty: all
+    of them). The aggregates then span the tasks that every chosen preset has.
+
+    Raises:
+        UserError: a chosen preset has no run in the directories.
+    """
+    if not presets:
+        return runs, order
+    unknown = [p for p in presets if p not in order]
+    if unknown:
+        raise UserError(f"--presets: no run of {', '.join(unknown)} in the report's "
+                        f"directories; their presets are {', '.join(order)}")
+    chosen = set(presets)
+    return [r for r in runs if r.preset in chosen], [p for p in order if p in chosen]
 
 
 def parse_comparisons(compare: Sequence[str], presets: Sequence[str]) -> list[tuple[str, str]]:
@@ -178,7 +199,8 @@ def parse_comparisons(compare: Sequence[str], presets: Sequence[str]) -> list[tu
 
 def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None = None,
                  reps: int | None = None, seed: int | None = None,
-                 metrics: Sequence[str] = (), compare: Sequence[str] = ()) -> Report:
+                 metrics: Sequence[str] = (), compare: Sequence[str] = (),
+                 presets: Sequence[str] = ()) -> Report:
     """``pome report``: writes report.md, report.csv, aggregates.csv (with rliable) and the
     plots (``metrics``: also one of each of these logged columns); returns the report.
 
@@ -190,7 +212,8 @@ def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None
     dirs = as_dirs(sweep_dirs)
     if out is None and len(dirs) > 1:
         raise UserError("a report of several directories needs --out (where report.md goes)")
-    report = build_report(dirs, paper, reps=reps, seed=seed, metrics=metrics, compare=compare)
+    report = build_report(dirs, paper, reps=reps, seed=seed, metrics=metrics, compare=compare,
+                          presets=presets)
     out = Path(out) if out is not None else dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(report.cells, out, report.intervals, report.metrics)
