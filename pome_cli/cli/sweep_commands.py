@@ -104,16 +104,31 @@ def report(
         help="Only these presets' runs (comma-separated; default: every preset in DIR), so "
              "that the aggregates span the tasks these presets share.",
     ),
+    envs: str | None = typer.Option(
+        None, "--envs", metavar="ENV,...",
+        help="Only the runs on these envs (comma-separated env ids; default: every env in "
+             "DIR).",
+    ),
 ) -> None:
     """Final scores over seeds with bootstrap intervals (rliable), next to the paper's tables;
     win counts; IQM and P(improvement) across tasks; plots."""
     from pome_cli.experiments.report import write_report
 
-    chosen = [p.strip() for p in presets.split(",") if p.strip()] if presets is not None else []
-    if presets is not None and not chosen:
+    chosen = _names("--presets", presets)
+    tasks = _names("--envs", envs)
+    result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [],
+                          compare=compare or [], presets=chosen,
+                          envs=tasks)
+    typer.echo(result.text)
+
+
+def _names(option: str, value: str | None) -> list[str]:
+    """A comma-separated option's names (``None``: not given, no names)."""
+    if value is None:
+        return []
+    names = [name.strip() for name in value.split(",") if name.strip()]
+    if not names:
         from pome_cli.runs.errors import UserError
 
-        raise UserError(f"--presets {presets!r}: expected preset names, comma-separated")
-    result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [],
-                          compare=compare or [], presets=chosen)
-    typer.echo(result.text)
+        raise UserError(f"{option} {value!r}: expected names, comma-separated")
+    return names

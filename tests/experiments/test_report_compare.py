@@ -86,12 +86,21 @@ def test_presets_keeps_the_chosen_ones(runs, tmp_path) -> None:
     assert every.intervals is not None and chosen.intervals is not None
     assert every.intervals.tasks == ("Acrobot-v1",)
     assert set(chosen.intervals.tasks) == {"Acrobot-v1", "CartPole-v1"}
+    # --envs: CartPole alone, where the third preset has no run; P(POME > PPO) there is the
+    # hand count of the first test, 4 of 6.
+    one = build_report(runs, envs=["CartPole-v1"])
+    assert {r.env for r in one.runs} == {"CartPole-v1"}
+    assert one.intervals is not None and one.intervals.tasks == ("CartPole-v1",)
+    assert "cartpole-pome-clean" not in one.intervals.presets
+    (got,) = one.intervals.improvements
+    assert (got.preset, got.baseline) == ("cartpole-pome", "cartpole-ppo")
+    assert got.estimate.point == pytest.approx(4 / 6)
 
 
 @pytest.mark.parametrize(("presets", "expected"), [
     ("cartpole-ppo,mujoco-ppo", "--presets: no run of mujoco-ppo in the report's directories; "
                                 "their presets are cartpole-ppo, cartpole-pome"),
-    (",", "--presets ',': expected preset names, comma-separated"),
+    (",", "--presets ',': expected names, comma-separated"),
 ])
 def test_an_unknown_preset_is_one_line_and_nothing_written(runs, tmp_path, presets,
                                                            expected) -> None:
@@ -100,3 +109,26 @@ def test_an_unknown_preset_is_one_line_and_nothing_written(runs, tmp_path, prese
     (line,) = err.strip().splitlines()
     assert code == 2 and line == "error: " + expected, line
     assert not out.exists()
+
+
+def test_an_env_without_runs_is_one_line_and_nothing_written(runs, tmp_path) -> None:
+    out = tmp_path / "report"
+    code, _, err = pome_in_process("report", str(runs), "--out", str(out),
+                                   "--envs", "CartPole-v1,Hopper-v4")
+    (line,) = err.strip().splitlines()
+    assert code == 2 and line == ("error: --envs: no run on Hopper-v4 in the report's "
+                                  "directories; their envs are CartPole-v1"), line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("given", "expected"), [
+    ("MinAtar/Breakout-v1", "MinAtar-Breakout"),  # as pome sweep --envs takes it
+    ("MinAtar-Breakout", "MinAtar-Breakout"),  # as the run directories name it
+    ("BreakoutNoFrameskip-v4", "Breakout"),
+    ("Hopper-v4", "Hopper-v4"),
+    ("Walker2d-v4", None),
+])
+def test_an_env_is_found_under_the_reports_name(given, expected) -> None:
+    from pome_cli.experiments.report import _report_env
+
+    assert _report_env(given, ["MinAtar-Breakout", "Breakout", "Hopper-v4"]) == expected

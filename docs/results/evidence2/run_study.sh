@@ -8,8 +8,12 @@
 # config.yaml go to docs/results/evidence2/runs/ (never checkpoints), from which the report is
 # made with the code of main:
 #
-#   pome report docs/results/evidence2/runs/mujoco --out docs/results/evidence2/report/mujoco \
-#       --metric losses/entropy
+#   pome report docs/results/evidence2/runs/mujoco --envs Hopper-v4,Walker2d-v4 \
+#       --out docs/results/evidence2/report/mujoco-falls --metric losses/entropy \
+#       --compare mujoco-decay:mujoco-pome --compare mujoco-pome-clean-critic:mujoco-pome
+#   pome report docs/results/evidence2/runs/mujoco --presets mujoco-ppo,mujoco-decay,mujoco-pome \
+#       --out docs/results/evidence2/report/mujoco-three-tasks --metric losses/entropy \
+#       --compare mujoco-decay:mujoco-pome
 #   pome report docs/results/evidence2/runs/minatar docs/results/minatar_study/runs \
 #       --out docs/results/evidence2/report/minatar --metric losses/entropy
 #   pome report docs/results/evidence2/runs/minatar docs/results/evidence2/runs/minatar-control \

@@ -98,7 +98,7 @@ __all__ = [
     "read_bonus_size",
     "read_episodes",
     "relative_improvement",
-    "select_presets",
+    "select_runs",
     "win_counts",
     "write_report",
 ]
@@ -123,19 +123,21 @@ class Report:
 
 def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None = None,
                  seed: int | None = None, metrics: Sequence[str] = (),
-                 compare: Sequence[str] = (), presets: Sequence[str] = ()) -> Report:
+                 compare: Sequence[str] = (), presets: Sequence[str] = (),
+                 envs: Sequence[str] = ()) -> Report:
     """Reads one or more sweep directories and computes the report (writes nothing).
 
     ``reps`` and ``seed`` of the bootstraps default to :data:`BOOTSTRAP_REPS` and
     :data:`BOOTSTRAP_SEED`. Without rliable, one warning on stderr and no intervals.
     ``metrics``: columns of the runs' ``metrics.csv`` to draw over agent steps; one that no
     run logged is a :class:`UserError`. ``compare``: ``"X:Y"`` pairs of presets whose
-    P(X > Y) the report adds (:func:`parse_comparisons`). ``presets``: only these presets'
-    runs are reported (:func:`select_presets`; empty: all).
+    P(X > Y) the report adds (:func:`parse_comparisons`). ``presets`` and ``envs``: only
+    the runs of these presets and on these envs are reported (:func:`select_runs`; empty:
+    all).
     """
     check_paper_choice(paper)
     dirs = as_dirs(sweep_dirs)
-    runs, order = select_presets(*combined_runs(dirs), presets)
+    runs, order = select_runs(*combined_runs(dirs), presets=presets, envs=envs)
     refuse_gameless(runs, dirs)
     envs = env_order({r.env for r in runs})
     columns = paper_columns(paper, order)
@@ -156,23 +158,47 @@ def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None
                   intervals, plots)
 
 
-def select_presets(
-    runs: list[RunData], order: list[str], presets: Sequence[str]
+def select_runs(
+    runs: list[RunData], order: list[str], *, presets: Sequence[str] = (),
+    envs: Sequence[str] = (),
 ) -> tuple[list[RunData], list[str]]:
-    """The runs of the chosen presets and their order in the report (``presets`` empty: all
-    of them). The aggregates then span the tasks that every chosen preset has.
+    """The runs of the chosen presets on the chosen envs, and the presets' order in the
+    report (either empty: all of them). The aggregates then span the tasks that every chosen
+    preset has among the chosen envs.
 
     Raises:
-        UserError: a chosen preset has no run in the directories.
+        UserError: a chosen preset or env has no run in the directories.
     """
-    if not presets:
-        return runs, order
-    unknown = [p for p in presets if p not in order]
-    if unknown:
-        raise UserError(f"--presets: no run of {', '.join(unknown)} in the report's "
-                        f"directories; their presets are {', '.join(order)}")
-    chosen = set(presets)
-    return [r for r in runs if r.preset in chosen], [p for p in order if p in chosen]
+    if presets:
+        unknown = [p for p in presets if p not in order]
+        if unknown:
+            raise UserError(f"--presets: no run of {', '.join(unknown)} in the report's "
+                            f"directories; their presets are {', '.join(order)}")
+        chosen = set(presets)
+        runs, order = [r for r in runs if r.preset in chosen], [p for p in order if p in chosen]
+    if envs:
+        have = env_order({r.env for r in runs})
+        wanted = {e: _report_env(e, have) for e in envs}
+        unknown = [e for e, name in wanted.items() if name is None]
+        if unknown:
+            raise UserError(f"--envs: no run on {', '.join(unknown)} in the report's "
+                            f"directories; their envs are {', '.join(have)}")
+        runs = [r for r in runs if r.env in wanted.values()]
+        order = [p for p in order if any(r.preset == p for r in runs)]
+    return runs, order
+
+
+def _report_env(name: str, have: Sequence[str]) -> str | None:
+    """The report's name of an env given as on the command line (``MinAtar/Breakout-v1``
+    is the report's ``MinAtar-Breakout``, ``BreakoutNoFrameskip-v4`` its ``Breakout``), or
+    ``None`` when no run is on it."""
+    from pome_cli.envs.factory import canonical_env_id, is_minatar, minatar_id
+
+    names = [name, canonical_env_id(name), name.replace("/", "-")]
+    minatar = minatar_id(name) if is_minatar(name) else None
+    if minatar is not None:
+        names.append("MinAtar-" + minatar.split("/")[1].split("-")[0])
+    return next((n for n in names if n in have), None)
 
 
 def parse_comparisons(compare: Sequence[str], presets: Sequence[str]) -> list[tuple[str, str]]:
@@ -200,7 +226,7 @@ def parse_comparisons(compare: Sequence[str], presets: Sequence[str]) -> list[tu
 def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None = None,
                  reps: int | None = None, seed: int | None = None,
                  metrics: Sequence[str] = (), compare: Sequence[str] = (),
-                 presets: Sequence[str] = ()) -> Report:
+                 presets: Sequence[str] = (), envs: Sequence[str] = ()) -> Report:
     """``pome report``: writes report.md, report.csv, aggregates.csv (with rliable) and the
     plots (``metrics``: also one of each of these logged columns); returns the report.
 
@@ -213,7 +239,7 @@ def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None
     if out is None and len(dirs) > 1:
         raise UserError("a report of several directories needs --out (where report.md goes)")
     report = build_report(dirs, paper, reps=reps, seed=seed, metrics=metrics, compare=compare,
-                          presets=presets)
+                          presets=presets, envs=envs)
     out = Path(out) if out is not None else dirs[0]
     out.mkdir(parents=True, exist_ok=True)
     plots = write_plots(report.cells, out, report.intervals, report.metrics)
