@@ -39,7 +39,7 @@ nav:
   - Reproducing the paper: reproducing.md
   - Results:
       - results.md
-      - Evidence II, α annealed (in progress): results/evidence2/README.md
+      - Evidence II, α annealed: results/evidence2/README.md
       - The Atari baseline, 5 seeds: results/atari_baseline/README.md
       - MinAtar study: results/minatar_study/README.md
       - MuJoCo, 1M steps: results/mujoco/README.md
