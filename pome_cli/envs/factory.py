@@ -33,6 +33,7 @@ from pome_cli.runs.env_ids import (
     atari_rom_id,
     canonical_env_id,
     display_atari,
+    display_minatar,
     entry_point_family,
     is_minatar,
     minatar_id,
@@ -103,7 +104,7 @@ def resolve_env(name: str) -> EnvSpec:
         minatar = minatar_id(name)
         if minatar is not None:
             _ensure_minatar()
-            return EnvSpec("minatar", minatar, "MinAtar-" + minatar.split("/")[1].split("-")[0])
+            return EnvSpec("minatar", minatar, display_minatar(minatar))
         choices = [f"MinAtar/{g}-v1" for g in MINATAR_GAMES]
         raise UserError(f"unknown MinAtar game '{name}'{_suggest(name, choices)}")
     rom = atari_rom_id(name)

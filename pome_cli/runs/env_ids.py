@@ -142,6 +142,12 @@ def is_minatar(name: str) -> bool:
     return name.lower().startswith("minatar/")
 
 
+def display_minatar(minatar: str) -> str:
+    """The folder name of a MinAtar id (``MinAtar-Breakout`` for ``MinAtar/Breakout-v1``), as
+    a sweep's run directories and reports name the game."""
+    return "MinAtar-" + minatar.split("/")[1].split("-")[0]
+
+
 def minatar_id(name: str) -> str | None:
     """``MinAtar/<Game>-v<N>`` of a MinAtar name (any case; no version: ``v1``), or ``None``."""
     if not is_minatar(name):

@@ -192,12 +192,12 @@ def _report_env(name: str, have: Sequence[str]) -> str | None:
     """The report's name of an env given as on the command line (``MinAtar/Breakout-v1``
     is the report's ``MinAtar-Breakout``, ``BreakoutNoFrameskip-v4`` its ``Breakout``), or
     ``None`` when no run is on it."""
-    from pome_cli.envs.factory import canonical_env_id, is_minatar, minatar_id
+    from pome_cli.runs.env_ids import canonical_env_id, display_minatar, minatar_id
 
     names = [name, canonical_env_id(name), name.replace("/", "-")]
-    minatar = minatar_id(name) if is_minatar(name) else None
+    minatar = minatar_id(name)
     if minatar is not None:
-        names.append("MinAtar-" + minatar.split("/")[1].split("-")[0])
+        names.append(display_minatar(minatar))
     return next((n for n in names if n in have), None)
 
 
