@@ -17,7 +17,8 @@
 #   pome report docs/results/evidence2/runs/minatar docs/results/minatar_study/runs \
 #       --out docs/results/evidence2/report/minatar --metric losses/entropy
 #   pome report docs/results/evidence2/runs/minatar docs/results/evidence2/runs/minatar-control \
-#       --out docs/results/evidence2/report/minatar-control --metric losses/entropy
+#       --out docs/results/evidence2/report/minatar-control --metric losses/entropy \
+#       --compare minatar-decay:minatar-pome
 #
 # OUT (default sweeps/evidence2) holds the worktree and the sweeps (not committed).
 set -euo pipefail
