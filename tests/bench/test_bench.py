@@ -31,60 +31,65 @@ def test_throughput_runs_a_preset_with_overrides_of_its_own(tmp_path: Path):
     assert "minatar-ppo/minatar-pome+model_fit=inline" in suite["paired_ratios"]
 
 
-def test_throughput_smoke(tmp_path: Path):
+def _smoke(tmp_path: Path, *flags: str) -> tuple[dict, str]:
+    """``bench/throughput.py --smoke`` with these flags: its JSON report and its markdown."""
     out, md = tmp_path / "bench.json", tmp_path / "bench.md"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
-         "atari,cartpole", "--no-sb3", "--no-roofline", "--json", str(out), "--markdown",
-         str(md)], capture_output=True, text=True, timeout=generous(600))
+        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", *flags, "--no-sb3",
+         "--json", str(out), "--markdown", str(md)],
+        capture_output=True, text=True, timeout=generous(600))
     assert proc.returncode == 0, proc.stderr
-    report = json.loads(out.read_text())
-    assert {"cpu", "cores", "torch", "torch_threads", "device"} <= set(report["machine"])
-    suites = {s["suite"]: s for s in report["suites"]}
-    assert set(suites) == {"atari", "cartpole"}
-    atari = suites["atari"]
-    assert set(atari["rows"]) == {"raw-env", "atari-ppo", "atari-nondecay", "atari-model-based"}
-    for name, row in atari["rows"].items():
+    return json.loads(out.read_text()), md.read_text()
+
+
+def _check_rows(suite: dict, presets: dict[str, str]) -> None:
+    """Every row ran once without errors and measured every phase; the rows ran the smoke's
+    overrides, each preset its own ``pome.target`` (``presets``: preset → target)."""
+    assert set(suite["rows"]) == {"raw-env", *presets}
+    for name, row in suite["rows"].items():
         assert row["repeats"] == 1 and not row["errors"], (name, row["errors"])
         assert row["sps_median"] > 0 and row["peak_rss_mb"] > 0
         if name != "raw-env":
             assert set(row["phases"]) == PHASES
-    assert atari["rows"]["atari-nondecay"]["phases"]["time/model_train_s"] > 0
-    # What the rows measured (no timing asserted): the PPO row ran a model-free config, for
-    # which the wrapper builds no dynamics model, so its model-training phase trained nothing;
-    # the other two rows ran configs with a model.
-    assert atari["overrides"] == ["ppo.num_steps=16", "env.num_envs=2", "ppo.num_minibatches=2"]
-    targets = {}
-    for name in ("atari-ppo", "atari-nondecay", "atari-model-based"):
-        assert 0 <= atari["rows"][name]["phases"]["time/model_train_s"] < float("inf")
-        cfg = config_mod.resolve(name, atari["overrides"], {"env.id": atari["env"]})
+            assert 0 <= row["phases"]["time/model_train_s"] < float("inf")
+    assert suite["overrides"] == ["ppo.num_steps=16", "env.num_envs=2", "ppo.num_minibatches=2"]
+    for name, target in presets.items():
+        cfg = config_mod.resolve(name, suite["overrides"], {"env.id": suite["env"]})
         assert (cfg.env.num_envs, cfg.ppo.num_steps) == (2, 16), name
-        targets[name] = cfg.pome.target
-    assert targets == {"atari-ppo": "model_free", "atari-nondecay": "pome",
-                       "atari-model-based": "model_based"}
-    assert set(atari["ratios"]) == {"atari-nondecay/atari-ppo", "atari-model-based/atari-ppo",
-                                    "atari-ppo/raw-env"}
+        assert cfg.pome.target == target, name
     # One repeat: the median of the per-repeat ratios is that repeat's ratio of the medians.
-    assert set(atari["paired_ratios"]) == set(atari["ratios"])
-    for key, value in atari["paired_ratios"].items():
-        assert value == pytest.approx(atari["ratios"][key]), key
-    assert set(suites["cartpole"]["rows"]) == {"raw-env", "cartpole-ppo", "cartpole-pome"}
-    text = md.read_text()
-    assert "| atari-nondecay |" in text and report["machine"]["cpu"] in text
-    assert "Ratios of the medians:" in text and "Median of the per-repeat ratios:" in text
+    assert set(suite["paired_ratios"]) == set(suite["ratios"])
+    for key, value in suite["paired_ratios"].items():
+        assert value == pytest.approx(suite["ratios"][key]), key
 
 
-def test_throughput_roofline_smoke(tmp_path: Path):
-    """The per-phase multiply-adds and kernel rates, on CartPole's small networks."""
-    out, md = tmp_path / "bench.json", tmp_path / "bench.md"
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "bench" / "throughput.py"), "--smoke", "--suites",
-         "cartpole", "--presets", "cartpole-pome", "--no-sb3", "--json", str(out),
-         "--markdown", str(md)], capture_output=True, text=True, timeout=generous(600))
-    assert proc.returncode == 0, proc.stderr
-    suite = json.loads(out.read_text())["suites"][0]
+def test_throughput_smoke(tmp_path: Path):
+    """CartPole's rows, with the per-phase multiply-adds and kernel rates (the roofline)."""
+    report, text = _smoke(tmp_path, "--suites", "cartpole")
+    assert {"cpu", "cores", "torch", "torch_threads", "device"} <= set(report["machine"])
+    (suite,) = report["suites"]
+    assert suite["suite"] == "cartpole"
+    _check_rows(suite, {"cartpole-ppo": "model_free", "cartpole-pome": "pome"})
+    # What the rows measured (no timing asserted): the PPO row ran a model-free config, for
+    # which the wrapper builds no dynamics model; the POME row trained one.
+    assert suite["rows"]["cartpole-pome"]["phases"]["time/model_train_s"] > 0
+    assert set(suite["ratios"]) == {"cartpole-pome/cartpole-ppo", "cartpole-ppo/raw-env"}
     assert "roofline" in suite["rows"]["cartpole-pome"], suite["rows"]["cartpole-pome"].keys()
-    assert "multiply-adds per phase" in md.read_text()
+    assert "| cartpole-pome |" in text and report["machine"]["cpu"] in text
+    assert "Ratios of the medians:" in text and "Median of the per-repeat ratios:" in text
+    assert "multiply-adds per phase" in text
+
+
+@pytest.mark.slow  # about 30 s: four Atari workers
+def test_throughput_atari_smoke(tmp_path: Path):
+    report, text = _smoke(tmp_path, "--suites", "atari", "--no-roofline")
+    (suite,) = report["suites"]
+    _check_rows(suite, {"atari-ppo": "model_free", "atari-nondecay": "pome",
+                        "atari-model-based": "model_based"})
+    assert suite["rows"]["atari-nondecay"]["phases"]["time/model_train_s"] > 0
+    assert set(suite["ratios"]) == {"atari-nondecay/atari-ppo", "atari-model-based/atari-ppo",
+                                    "atari-ppo/raw-env"}
+    assert "| atari-nondecay |" in text
 
 
 def test_wrapper_overhead_smoke(tmp_path: Path):
