@@ -49,7 +49,6 @@ def one_thread() -> Iterator[None]:
         torch.set_num_threads(threads)
 
 
-
 @pytest.fixture
 def sb3_logs_in_tmp_path(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """SB3's default logger makes a folder under the system's temporary directory at every

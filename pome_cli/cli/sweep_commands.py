@@ -113,22 +113,12 @@ def report(
     """Final scores over seeds with bootstrap intervals (rliable), next to the paper's tables;
     win counts; IQM and P(improvement) across tasks; plots."""
     from pome_cli.experiments.report import write_report
+    from pome_cli.experiments.sweep.plan import split_list
 
-    chosen = _names("--presets", presets)
-    tasks = _names("--envs", envs)
-    result = write_report(sweep_dirs, paper=paper, out=out, metrics=metric or [],
-                          compare=compare or [], presets=chosen,
-                          envs=tasks)
+    result = write_report(
+        sweep_dirs, paper=paper, out=out, metrics=metric or [], compare=compare or [],
+        presets=split_list(presets, "--presets") if presets is not None else [],
+        envs=split_list(envs, "--envs") if envs is not None else [],
+    )
     typer.echo(result.text)
 
-
-def _names(option: str, value: str | None) -> list[str]:
-    """A comma-separated option's names (``None``: not given, no names)."""
-    if value is None:
-        return []
-    names = [name.strip() for name in value.split(",") if name.strip()]
-    if not names:
-        from pome_cli.runs.errors import UserError
-
-        raise UserError(f"{option} {value!r}: expected names, comma-separated")
-    return names

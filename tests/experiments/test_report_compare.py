@@ -100,7 +100,7 @@ def test_presets_keeps_the_chosen_ones(runs, tmp_path) -> None:
 @pytest.mark.parametrize(("presets", "expected"), [
     ("cartpole-ppo,mujoco-ppo", "--presets: no run of mujoco-ppo in the report's directories; "
                                 "their presets are cartpole-ppo, cartpole-pome"),
-    (",", "--presets ',': expected names, comma-separated"),
+    (",", "--presets: expected a comma-separated list, got ','"),
 ])
 def test_an_unknown_preset_is_one_line_and_nothing_written(runs, tmp_path, presets,
                                                            expected) -> None:
