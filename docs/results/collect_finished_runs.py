@@ -1,14 +1,16 @@
 """Copy the finished runs of sweep directories into a committed result folder.
 
 A finished run (its ``checkpoints/final.pt`` written) gives its ``config.yaml``,
-``metrics.csv`` and ``episodes.csv`` — never its checkpoints or TensorBoard files — to
+``metrics.csv``, ``episodes.csv`` and, where it has one, ``provenance.json`` (the code and
+machine it ran on) — never its checkpoints or TensorBoard files — to
 ``INTO/<preset>/<env>/seed<k>/``, which is what ``pome report`` reads from committed files.
-A run already there with the same files is left alone; one that differs is refused (one line,
-exit 2), since a result folder takes each (preset, env, seed) once. With ``--keep-committed``,
-a rerun of a committed run (the same ``config.yaml``: a sweep on a new machine starts again the
-runs of a variant that was only partly done) keeps the committed copy, with a line saying so;
-one with another ``config.yaml`` is still refused. Prints one line per run copied: its key,
-games and the mean raw score of its last 100 games.
+A run already there with the same files is left alone (a ``provenance.json`` that only one of
+the two has is not compared: runs made before runs recorded it have none); one that differs
+is refused (one line, exit 2), since a result folder takes each (preset, env, seed) once.
+With ``--keep-committed``, a rerun of a committed run (the same ``config.yaml``: a sweep on a
+new machine starts again the runs of a variant that was only partly done) keeps the committed
+copy, with a line saying so; one with another ``config.yaml`` is still refused. Prints one
+line per run copied: its key, games and the mean raw score of its last 100 games.
 
     python docs/results/collect_finished_runs.py sweeps/minatar_study/minatar-ppo \\
         --into docs/results/minatar_study/runs
@@ -26,6 +28,8 @@ from pathlib import Path
 
 FILES = ("config.yaml", "metrics.csv", "episodes.csv")
 """What a committed run holds."""
+OPTIONAL = ("provenance.json",)
+"""What a committed run holds where the run wrote it (``pome_cli.runs.layout``)."""
 
 
 def finished_runs(sweep_dir: Path) -> list[Path]:
@@ -55,7 +59,9 @@ def collect(sweep_dir: Path, into: Path, keep_committed: bool = False) -> list[s
         if missing:
             raise SystemExit(f"error: {run} is finished but has no {', '.join(missing)}")
         if dest.exists():
-            differ = [n for n in FILES if not filecmp.cmp(run / n, dest / n, shallow=False)]
+            both = [n for n in OPTIONAL if (run / n).exists() and (dest / n).exists()]
+            differ = [n for n in (*FILES, *both)
+                      if not filecmp.cmp(run / n, dest / n, shallow=False)]
             if differ and keep_committed and "config.yaml" not in differ:
                 lines.append(f"{key}: kept the committed copy ({', '.join(differ)} of this "
                              "rerun differ)")
@@ -66,7 +72,7 @@ def collect(sweep_dir: Path, into: Path, keep_committed: bool = False) -> list[s
         dest.parent.mkdir(parents=True, exist_ok=True)
         # Written beside and renamed: an interrupted copy leaves no half run behind.
         staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
-        for name in FILES:
+        for name in (*FILES, *(n for n in OPTIONAL if (run / n).exists())):
             shutil.copy2(run / name, staging / name)
         staging.rename(dest)
         games, mean = last_games_mean(dest / "episodes.csv")

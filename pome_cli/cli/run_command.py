@@ -19,6 +19,7 @@ from pome_cli.runs.config import Config, diff_lines
 from pome_cli.runs.errors import UserError
 from pome_cli.runs.layout import RunLayout
 from pome_cli.runs.progress import TrainingProgress
+from pome_cli.runs.provenance import record_segment
 from pome_cli.runs.run_dir import (
     checkpoint_path,
     create_run_dir,
@@ -189,6 +190,11 @@ STOP_NOTICE = (
 
 def _train(trainer: PPOTrainer, path: Path, *, run_name: str, resume_step: int | None) -> int:
     cfg = trainer.cfg
+    try:
+        record_segment(path, resume_step or 0, trainer.device)  # provenance.json
+    except BaseException:
+        trainer.close()
+        raise
     logger = RunLogger(
         path,
         config=config_mod.to_dict(cfg),

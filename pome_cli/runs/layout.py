@@ -1,8 +1,9 @@
 """The layout of a run directory and of a sweep's tree of them: the one place that names
 their files.
 
-A run directory holds ``config.yaml`` (the resolved config), ``metrics.csv`` (one row per
-iteration), ``episodes.csv`` (one row per finished game), ``tensorboard/`` and
+A run directory holds ``config.yaml`` (the resolved config), ``provenance.json`` (the code
+and machine of each start of the run), ``metrics.csv`` (one row per iteration),
+``episodes.csv`` (one row per finished game), ``tensorboard/`` and
 ``checkpoints/{latest,final}.pt``. A sweep puts run ``(preset, env, seed)`` at
 ``<out>/<preset>/<env>/seed<seed>``. The run, the sweep and the report all find files
 through :class:`RunLayout` and :func:`sweep_run_key`.
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 CONFIG_FILE = "config.yaml"
+PROVENANCE_FILE = "provenance.json"
 METRICS_FILE = "metrics.csv"
 EPISODES_FILE = "episodes.csv"
 TENSORBOARD_DIR = "tensorboard"
@@ -38,6 +40,10 @@ class RunLayout:
     @property
     def config(self) -> Path:
         return self.root / CONFIG_FILE
+
+    @property
+    def provenance(self) -> Path:
+        return self.root / PROVENANCE_FILE
 
     @property
     def metrics(self) -> Path:

@@ -13,6 +13,8 @@ paper's tables.
   Tables 1 and 2 (``pome_cli/paper_data``).
 * :mod:`.logged`: ``--metric NAME``, a logged column of ``metrics.csv`` over agent steps per
   task and preset (mean over seeds and a t-interval).
+* :mod:`.provenance`: per preset, the commits and versions its runs recorded, and a warning
+  where they mix.
 * :mod:`.tables`, :mod:`.document`, :mod:`.plots`: ``report.md``, ``report.csv``,
   ``aggregates.csv`` and ``plots/``.
 """
@@ -35,6 +37,11 @@ from pome_cli.experiments.report.intervals import (
 )
 from pome_cli.experiments.report.logged import MetricCurve, MetricPlot, metric_plots
 from pome_cli.experiments.report.plots import write_plots
+from pome_cli.experiments.report.provenance import (
+    PresetProvenance,
+    mix_warnings,
+    preset_provenance,
+)
 from pome_cli.experiments.report.reading import (
     BONUS_SIZE_COLUMNS,
     LAST_GAMES,
@@ -117,6 +124,8 @@ class Report:
     """The interval estimates; ``None`` without rliable."""
     metrics: list[MetricPlot] = field(default_factory=list)
     """The curves of the logged metrics asked for (``--metric``)."""
+    provenance: list[PresetProvenance] = field(default_factory=list)
+    """Per preset, the commits, versions, CPUs and devices its runs recorded."""
     files: list[Path] = field(default_factory=list)
     text: str = ""
 
@@ -154,8 +163,11 @@ def build_report(sweep_dirs: SweepDirs, paper: str = "auto", *, reps: int | None
     else:
         intervals = compute_intervals(rly, cells, order, reps=reps, seed=seed,
                                       comparisons=comparisons)
+    provenance = preset_provenance(runs, order)
+    for line in mix_warnings(provenance):
+        print(f"warning: {line}", file=sys.stderr)
     return Report(cells, runs, win_counts(cells), paper_win_counts(columns, envs), columns,
-                  intervals, plots)
+                  intervals, plots, provenance)
 
 
 def select_runs(

@@ -12,6 +12,7 @@ from pome_cli.experiments.report.intervals import (
     Intervals,
 )
 from pome_cli.experiments.report.logged import METRIC_POINTS
+from pome_cli.experiments.report.provenance import provenance_section
 from pome_cli.experiments.report.reading import LAST_GAMES, shown_path
 from pome_cli.experiments.report.reference import PAPER_TABLES
 from pome_cli.experiments.report.tables import (
@@ -138,6 +139,7 @@ def render_markdown(report: Report, dirs: list[Path], plots: list[Path], out: Pa
                   "reward and value parts.", "", bonus]
     metric_files = {out / "plots" / m.filename for m in report.metrics}
     lines += metric_section(report, [p for p in plots if p in metric_files], out)
+    lines += provenance_section(report.provenance)
     lines += ["", "## Runs not averaged in", "", unfinished_table(report.runs)]
     rest = [p for p in plots if p not in metric_files]
     if rest:
