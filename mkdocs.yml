@@ -38,7 +38,7 @@ nav:
   - Protocols: protocols.md
   - Reproducing the paper: reproducing.md
   - Results:
-      - results.md
+      - Results at a glance: results.md
       - Evidence II, α annealed: results/evidence2/README.md
       - The Atari baseline, 5 seeds: results/atari_baseline/README.md
       - MinAtar study: results/minatar_study/README.md
@@ -78,6 +78,8 @@ validation:
 hooks:
   - docs/hooks/config_reference.py
   - docs/hooks/repo_links.py
+  - docs/hooks/browser_assets.py
+  - docs/hooks/page_titles.py
 
 markdown_extensions:
   - admonition
@@ -104,9 +106,13 @@ markdown_extensions:
       inline_syntax: [round]
       block_syntax: [square, begin]
 
+# Served by the site itself, none from a CDN: docs/hooks/browser_assets.py copies MathJax and
+# Mermaid from packages of the docs extra into javascripts/vendor/ (and adds Mermaid to the
+# pages with a diagram, where Material for MkDocs uses it instead of loading its own).
+# MathJax's configuration comes before MathJax.
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/vendor/mathjax/tex-mml-chtml.js
 
 plugins:
   - search

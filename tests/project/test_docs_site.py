@@ -3,10 +3,13 @@
 The configuration page is generated from the config schema (docs/hooks/config_reference.py)
 and the API page from the docstrings (mkdocstrings, docs/hooks/griffe_rst.py); links to
 repository files outside the site become code text (docs/hooks/repo_links.py), while broken
-links still fail the build. The Markdown sources are checked for lines that render other than
-they read (a paragraph's line that starts with ``>`` becomes a block quote), the navigation
-for repeated titles, and titles and headings for internal wording (issue numbers). Needs the
-``docs`` extra (part of ``dev``).
+links still fail the build. The site serves its scripts itself (docs/hooks/browser_assets.py:
+Mermaid and MathJax from packages of the ``docs`` extra), so that it draws its diagram and its
+maths without a network; every page has a real title (docs/hooks/page_titles.py titles the
+generated ones). The Markdown sources are checked for lines that render other than they read
+(a paragraph's line that starts with ``>`` becomes a block quote), the navigation for
+repeated and missing titles, and titles and headings for internal wording (issue numbers).
+Needs the ``docs`` extra (part of ``dev``).
 """
 
 from __future__ import annotations
@@ -128,6 +131,20 @@ def _nav_titles(nav) -> list[str]:
     return titles
 
 
+def _untitled(nav) -> list[str]:
+    """The nav's entries without a title of their own (a bare ``page.md``), which MkDocs
+    names after the page's heading: under a section, the section's name again."""
+    found = []
+    for entry in nav:
+        if isinstance(entry, str):
+            found.append(entry)
+        elif isinstance(entry, dict):
+            for value in entry.values():
+                if isinstance(value, list):
+                    found += _untitled(value)
+    return found
+
+
 def test_navigation_titles_are_distinct_and_say_what_the_page_holds():
     import yaml
     from mkdocs.utils.yaml import get_yaml_loader
@@ -138,6 +155,12 @@ def test_navigation_titles_are_distinct_and_say_what_the_page_holds():
     assert len(titles) > 10
     assert len(titles) == len(set(titles)), sorted(t for t in titles if titles.count(t) > 1)
     assert not [t for t in titles if _INTERNAL.search(t)]
+    assert not _untitled(config["nav"])
+
+
+def test_the_check_finds_an_untitled_nav_entry():
+    nav = [{"Home": "index.md"}, {"Results": ["results.md", {"A study": "a/README.md"}]}]
+    assert _untitled(nav) == ["results.md"]
 
 
 def test_pages_name_no_issue_numbers():
@@ -149,6 +172,57 @@ def test_pages_name_no_issue_numbers():
             if _INTERNAL.search(line):
                 bad.append(f"{page.relative_to(ROOT)}:{number}: {line.strip()}")
     assert not bad, "\n".join(bad)
+
+
+_SCRIPT_SRC = re.compile(r"<script\b[^>]*?\bsrc=\"([^\"]*)\"")
+_REMOTE = re.compile(r"^(?:[a-zA-Z][a-zA-Z0-9+.-]*:|//)")
+
+
+def _scripts(page: Path) -> list[str]:
+    """The ``src`` of every ``<script>`` of a built page, in order."""
+    return _SCRIPT_SRC.findall(page.read_text(encoding="utf-8"))
+
+
+def _unserved_scripts(site: Path) -> list[str]:
+    """``page: src`` for each script a built page loads from another host, or names in the
+    site where the site has no such file (a path from the site's root, as the 404 page's,
+    or from the page's folder)."""
+    bad = []
+    for page in sorted(site.rglob("*.html")):
+        for src in _scripts(page):
+            path = src.split("?", 1)[0].split("#", 1)[0]
+            local = site / path.lstrip("/") if path.startswith("/") else page.parent / path
+            if _REMOTE.match(path) or not local.resolve().is_file():
+                bad.append(f"{page.relative_to(site)}: {src}")
+    return bad
+
+
+def test_the_check_finds_a_script_from_another_host_or_missing(tmp_path):
+    (tmp_path / "a.js").write_text("")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "index.html").write_text(
+        '<script src="../a.js"></script><script defer src="https://cdn.example/m.js"></script>'
+        '<script src="//cdn.example/x.js"></script><script src="../gone.js"></script>'
+        '<script src="/a.js"></script><script src="/sub/a.js"></script>'
+        "<script>inline()</script>")
+    assert _unserved_scripts(tmp_path) == [
+        "sub/index.html: https://cdn.example/m.js", "sub/index.html: //cdn.example/x.js",
+        "sub/index.html: ../gone.js", "sub/index.html: /sub/a.js"]
+
+
+def _title(page: Path) -> str:
+    """A built page's title, the site's name after it left out."""
+    title = html.unescape(re.search(r"<title>(.*?)</title>", page.read_text(encoding="utf-8"))[1])
+    return title.removesuffix(" - pome")
+
+
+def _title_from_file_name(page: Path) -> str:
+    """The title MkDocs makes from a page's file name where nothing else gives one."""
+    title = page.stem.replace("-", " ").replace("_", " ")
+    return title.capitalize() if title.lower() == title else title
+
+
+_PATH_IN_TITLE = re.compile(r"\b(?:docs|sweeps|runs)/|\.md\b|^Sweep report")
 
 
 def _built(site: Path, page: Path) -> Path:
@@ -182,7 +256,21 @@ def test_site_builds_strict_with_generated_pages(tmp_path):
     assert not [p for p in config.preset_names() if p not in codes]
     # The README's diagram is on the home page, drawn by Material's mermaid support.
     home = (site / "index.html").read_text(encoding="utf-8")
-    assert re.search(r'<pre class="mermaid"><code>flowchart LR', home)
+    assert re.search(r'<pre class="mermaid"><code>flowchart TD', home)
+    # The site serves its scripts itself (docs/hooks/browser_assets.py): Mermaid on the page
+    # with the diagram, before Material's bundle (which then loads none of its own), MathJax
+    # and the fonts it loads from beside itself; no page loads a script from another host.
+    assert not _unserved_scripts(site), "\n".join(_unserved_scripts(site))
+    scripts = _scripts(site / "index.html")
+    mermaid = scripts.index("javascripts/vendor/mermaid.min.js")
+    assert mermaid < next(i for i, src in enumerate(scripts) if "/bundle." in src)
+    assert "../javascripts/vendor/mermaid.min.js" not in _scripts(site / "api" / "index.html")
+    assert "../javascripts/vendor/mathjax/tex-mml-chtml.js" in _scripts(
+        site / "algorithm" / "index.html")
+    fonts = site / "javascripts" / "vendor" / "mathjax" / "output" / "chtml" / "fonts"
+    assert (fonts / "woff-v2" / "MathJax_Main-Regular.woff").is_file()
+    assert "globalThis" in (site / "javascripts" / "vendor" / "mermaid.min.js").read_text(
+        encoding="utf-8")[-300:]  # the browser bundle, which sets the global ``mermaid``
     # A page has the block quotes its source means to have, and no others.
     for page in _pages()[1:]:
         built = _built(site, page)
@@ -192,6 +280,19 @@ def test_site_builds_strict_with_generated_pages(tmp_path):
     titles = [re.search(r"<title>(.*?)</title>", p.read_text(encoding="utf-8"))[1]
               for p in site.rglob("index.html")]
     assert not [t for t in titles if _INTERNAL.search(t)]
+    # Every page has a real title: none made from its file name ("Mujoco iteration") or
+    # naming a path ("Sweep report: docs/results/…"); docs/hooks/page_titles.py gives the
+    # generated pages theirs.
+    named = {page: _title(_built(site, page)) for page in _pages()[1:]
+             if _built(site, page).exists() and page.name != "index.md"}
+    from_file_names = [f"{page.relative_to(ROOT)}: {title}" for page, title in named.items()
+                       if title == _title_from_file_name(page)
+                       and not re.search(rf"^# {re.escape(title)}$",
+                                         page.read_text(encoding="utf-8"), re.M)]
+    assert not from_file_names, "\n".join(from_file_names)
+    with_paths = [f"{page.relative_to(ROOT)}: {title}" for page, title in named.items()
+                  if _PATH_IN_TITLE.search(title)]
+    assert not with_paths, "\n".join(with_paths)
 
     # Files that are not documentation stay out of the site.
     assert not (site / "results" / "collect_finished_runs.py").exists()
