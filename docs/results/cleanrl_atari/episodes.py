@@ -3,12 +3,15 @@
 ``episodes LOG --into DIR``: the ``global_step=..., episodic_return=..., episodic_length=...``
 lines that ``ppo_atari_gym1.py`` prints at the end of each game, as ``DIR/episodes.csv`` with
 the columns ``pome`` writes for the same quantities (``global_step``, ``score``: the game's raw
-points, ``frames``: its length in frames). ``provenance --into DIR --code TEXT``:
-``DIR/provenance.json`` with the code (``TEXT``: the implementation and its commit), the
-versions of python, torch, gymnasium, ale-py and numpy, and the CPU model.
+points, ``frames``: its length in frames). ``provenance --into DIR --implementation NAME
+--commit SHA --started-at ISO``: ``DIR/provenance.json`` in the format ``pome run`` writes
+(:mod:`pome_cli.runs.provenance`: one segment, with the commit, the versions of python, torch,
+gymnasium, ale-py, mujoco and minatar, the CPU model and the device) and the implementation's
+name; run in the environment the runs ran in.
 
     python docs/results/cleanrl_atari/episodes.py episodes stdout.log --into run_dir
-    python docs/results/cleanrl_atari/episodes.py provenance --into run_dir --code "cleanrl fe8d8a0"
+    python docs/results/cleanrl_atari/episodes.py provenance --into run_dir \
+        --implementation cleanrl --commit fe8d8a03... --started-at 2026-12-25T13:06:00+00:00
 """
 
 from __future__ import annotations
@@ -40,15 +43,17 @@ def cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def provenance(code: str) -> dict[str, object]:
-    versions = {}
-    for name in ("torch", "gymnasium", "ale-py", "numpy"):
+def provenance(implementation: str, commit: str, started_at: str) -> dict[str, object]:
+    packages = {}
+    for name in ("torch", "gymnasium", "ale-py", "mujoco", "minatar"):
         try:
-            versions[name] = metadata.version(name)
+            packages[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
-            versions[name] = None
-    return {"code": code, "python": platform.python_version(), "versions": versions,
-            "cpu": cpu_model(), "device": "cpu"}
+            packages[name] = "not installed"
+    segment = {"start_step": 0, "started_at": started_at, "implementation": implementation,
+               "commit": commit, "dirty": False, "python": platform.python_version(),
+               "packages": packages, "cpu": cpu_model(), "device": "cpu"}
+    return {"format": 1, "segments": [segment]}
 
 
 def main() -> None:
@@ -59,7 +64,9 @@ def main() -> None:
     ep.add_argument("--into", type=Path, required=True)
     pv = sub.add_parser("provenance")
     pv.add_argument("--into", type=Path, required=True)
-    pv.add_argument("--code", required=True)
+    pv.add_argument("--implementation", required=True)
+    pv.add_argument("--commit", required=True)
+    pv.add_argument("--started-at", required=True)
     args = parser.parse_args()
     if args.what == "episodes":
         rows = games(args.log.read_text())
@@ -70,7 +77,8 @@ def main() -> None:
         print(f"{args.into}: {len(rows)} games")
     else:
         (args.into / "provenance.json").write_text(
-            json.dumps(provenance(args.code), indent=2) + "\n")
+            json.dumps(provenance(args.implementation, args.commit, args.started_at), indent=2)
+            + "\n")
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ cleanrl() {  # cleanrl SEED: its stdout is the log that episodes.py reads
   touch "$dir/done"
 }
 for seed in ${SEEDS:-1 2 3 4 5}; do
+  started=$(date -u +%Y-%m-%dT%H:%M:%S+00:00)
   ours "$seed" > "$OUT/ours-$seed.log" 2>&1 &
   cleanrl "$seed" > "$OUT/cleanrl-$seed.log" 2>&1 &
   wait
@@ -58,13 +59,15 @@ for seed in ${SEEDS:-1 2 3 4 5}; do
   if [ -f "$src/checkpoints/final.pt" ]; then
     dest="$HERE/runs/atari-ppo/Breakout/seed$seed"; mkdir -p "$dest"
     cp "$src/config.yaml" "$src/metrics.csv" "$src/episodes.csv" "$dest/"
-    python "$HERE/episodes.py" provenance --into "$dest" --code "pome $(git rev-parse "$COMMIT")"
+    python "$HERE/episodes.py" provenance --into "$dest" --implementation pome \
+      --commit "$(git rev-parse "$COMMIT")" --started-at "$started"
   fi
   src="$OUT/runs/cleanrl-ppo_atari/Breakout/seed$seed"
   if [ -f "$src/done" ]; then
     dest="$HERE/runs/cleanrl-ppo_atari/Breakout/seed$seed"; mkdir -p "$dest"
     cp "$src/episodes.csv" "$src/command.txt" "$dest/"
-    python "$HERE/episodes.py" provenance --into "$dest" --code "cleanrl $cleanrl_commit"
+    python "$HERE/episodes.py" provenance --into "$dest" --implementation cleanrl \
+      --commit "$cleanrl_commit" --started-at "$started"
   fi
 done
 python "$HERE/table.py"
