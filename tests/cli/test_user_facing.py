@@ -206,14 +206,21 @@ def a_record(step: int, sps: float, seconds: float | None = None) -> IterationMe
 
 
 def shown(interactive: bool, total: int, record: IterationMetrics) -> str:
-    """What ``TrainingProgress`` writes for ``record``: the bar's last frame, or its line."""
+    """What ``TrainingProgress`` writes for ``record``, after a first iteration (which only
+    starts the rate) at ``record``'s SPS: the bar's last frame, or its last line."""
     out = io.StringIO()
     console = Console(file=out, force_terminal=interactive, width=200, color_system=None)
-    progress = TrainingProgress(total, 0, title="Seaquest", console=console)
+    now = [0.0]
+    progress = TrainingProgress(total, 0, title="Seaquest", console=console,
+                                clock=lambda: now[0])
     assert progress.interactive is interactive
+    first = min(1_024, record.global_step)
     with progress:
+        progress.update(a_record(first, record.sps))
+        now[0] = (record.global_step - first) / record.sps if record.sps > 0 else 10.0
         progress.update(record)
-    return re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", out.getvalue()).split("\r")[-1].strip()
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", out.getvalue()).split("\r")[-1].strip()
+    return text.splitlines()[-1]
 
 
 @pytest.mark.parametrize("step, sps, eta", [(199_680, 512.0, "05:19:01"),
@@ -232,8 +239,8 @@ def test_the_bar_and_the_lines_write_steps_and_eta_alike(step: int, sps: float, 
 def test_the_eta_comes_from_the_iterations_not_from_start_up(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """``charts/SPS`` counts start-up (1 SPS here); the ETA does not: first the first
-    iteration's own seconds, then the time since it ended."""
+    """``charts/SPS`` counts start-up (1 SPS here); the ETA does not: warming up at the first
+    iteration, then the steps over the time since it ended."""
     now = [100.0]
     monkeypatch.setattr("pome_cli.runs.progress.time.monotonic", lambda: now[0])
     out = io.StringIO()
@@ -244,7 +251,7 @@ def test_the_eta_comes_from_the_iterations_not_from_start_up(
         now[0] = 112.0  # 12 s on: past the plain lines' 10 s spacing
         progress.update(a_record(13_312, sps=1.5, seconds=2.0))  # 12,288 steps in 12 s
     first, second = re.findall(r"ETA (\S+)", out.getvalue())
-    assert first == formatting.clock((1_025_024 - 1_024) / 512) == "00:33:20"
+    assert first == "—"
     assert second == formatting.clock((1_025_024 - 13_312) / 1_024) == "00:16:28"
 
 

@@ -254,7 +254,8 @@ def write_report(sweep_dirs: SweepDirs, *, paper: str = "auto", out: Path | None
                           presets=presets, envs=envs)
     out = Path(out) if out is not None else dirs[0]
     out.mkdir(parents=True, exist_ok=True)
-    plots = write_plots(report.cells, out, report.intervals, report.metrics)
+    plots = write_plots(report.cells, out, report.intervals, report.metrics, reps=reps,
+                        seed=seed)
     atomic_write_text(out / "report.md", render_markdown(report, dirs, plots, out))
     atomic_write_text(out / "report.csv", csv_text(report.cells, report.intervals))
     report.files = [out / "report.md", out / "report.csv"]

@@ -19,7 +19,8 @@ runs are resampled within each task, the tasks stay fixed.
   rliable's independent stratified bootstrap of the two.
 * A performance profile (the share of runs × tasks whose normalised score exceeds τ) and an
   IQM sample-efficiency curve (the IQM of the normalised rolling last-100-games score on a
-  common step grid), with pointwise intervals.
+  common step grid), with pointwise intervals; a task without fixed references is normalised
+  on the curve by its map widened to the curve's range, so the curve stays within [0, 1].
 
 The bootstrap itself (rliable's estimates, each seeded by itself, and the statistics they
 resample) is :mod:`~pome_cli.experiments.report.bootstrap`; its names are importable from here
@@ -149,6 +150,15 @@ class Intervals:
     """Per preset, the share of runs × tasks above τ (``x``: the τ grid)."""
     curve: dict[str, Band] = field(default_factory=dict)
     """Per preset, the IQM of the normalised rolling score (``x``: agent steps)."""
+    curve_normalizations: dict[str, Normalization] = field(default_factory=dict)
+    """Per task of :attr:`curve`, the map of its curve (:meth:`Normalization.widened`)."""
+
+    @property
+    def widened_tasks(self) -> list[str]:
+        """The tasks whose curve map differs from their normalisation: no fixed reference,
+        and a curve outside the final scores' range."""
+        return [t for t, n in self.curve_normalizations.items()
+                if n != self.normalizations.get(t)]
 
     def selection(self, preset: str) -> Selection | None:
         """The runs the aggregates of ``preset`` use."""
@@ -231,7 +241,8 @@ def compute_intervals(rly: Rliable, cells: list[Cell], order: Sequence[str] = ()
                                for metric, estimate in zip(AGGREGATE_METRICS, estimates,
                                                            strict=True)]
         out.profile = performance_profiles(rly, selections, norms, reps, seed)
-        out.curve = iqm_curves(rly, selections, norms, reps, seed)
+        out.curve, out.curve_normalizations = iqm_curves(rly, selections, norms, reps,
+                                                         seed)
     out.improvements = improvements(rly, by_preset, by_task, reps, seed, comparisons)
     return out
 
@@ -286,24 +297,31 @@ def performance_profiles(rly: Rliable, selections: dict[str, Selection],
 
 
 def iqm_curves(rly: Rliable, selections: dict[str, Selection],
-               norms: dict[str, Normalization], reps: int, seed: int) -> dict[str, Band]:
+               norms: dict[str, Normalization], reps: int,
+               seed: int) -> tuple[dict[str, Band], dict[str, Normalization]]:
     """Each preset's IQM of the normalised rolling last-100-games score at the points of a
     common step grid (up to the fewest steps any selected run reached; only points where
-    every selected run has finished a game), with pointwise stratified-bootstrap CIs."""
+    every selected run has finished a game), with pointwise stratified-bootstrap CIs; and the
+    map of each task's curve: its normalisation, widened for a task without fixed references
+    to hold every point drawn on it (:meth:`Normalization.widened`: within [0, 1])."""
     top = min(r.steps for s in selections.values() for runs in s.runs.values() for r in runs)
     if top <= 0:
-        return {}
+        return {}, {}
     grid = np.linspace(0, top, CURVE_POINTS + 1)[1:]
-    values = {}
-    for preset, chosen in selections.items():
-        per_task = [norms[t](np.stack([rolling_curve(r, grid) for r in chosen.runs[t]]))
-                    for t in chosen.tasks]
-        values[preset] = np.stack(per_task, axis=1)  # k × tasks × points
-    keep = np.all([np.isfinite(v).all(axis=(0, 1)) for v in values.values()], axis=0)
+    raw = {preset: np.stack([np.stack([rolling_curve(r, grid) for r in chosen.runs[t]])
+                             for t in chosen.tasks], axis=1)  # k × tasks × points
+           for preset, chosen in selections.items()}
+    keep = np.all([np.isfinite(v).all(axis=(0, 1)) for v in raw.values()], axis=0)
     if not keep.any():
-        return {}
+        return {}, {}
+    tasks = next(iter(selections.values())).tasks
+    maps = {t: norms[t].widened(np.concatenate([v[:, i][:, keep].ravel()
+                                                for v in raw.values()]))
+            for i, t in enumerate(tasks)}
     out = {}
-    for preset, curves in values.items():
-        point, ci = interval_estimate(rly, curves[..., keep], pointwise_iqm, reps, seed)
+    for preset, curves in raw.items():
+        normalized = np.stack([maps[t](curves[:, i][:, keep]) for i, t in enumerate(tasks)],
+                              axis=1)
+        point, ci = interval_estimate(rly, normalized, pointwise_iqm, reps, seed)
         out[preset] = Band(grid[keep], point, ci[0], ci[1])
-    return out
+    return out, maps

@@ -28,6 +28,13 @@ change with the runs in the report (the report says so):
 A task whose rule leaves no spread (``1`` at or below ``0``) has no normalised score, and is
 left out of the aggregates.
 
+A learning curve (the IQM curve's rolling scores over agent steps) of a task without fixed
+references uses the task's map widened to hold every point of the curves drawn on it
+(:meth:`Normalization.widened`): the fallbacks' constants are final scores, which the early
+steps fall far below, so the curve stays within [0, 1] by construction. A task with fixed
+references keeps its map on the curve too (below 0: below the random score; above 1: past the
+human, expert or upper score).
+
 A reference file with a malformed row (a missing field, a value that is not a finite number,
 a duplicate id, ``1`` not above ``0``) or without a row it needs (one of the paper's Atari
 games; the random score under a MinAtar game's upper reference) is refused with a
@@ -124,6 +131,21 @@ class Normalization:
         if not self.defined:
             return np.full_like(values, np.nan)
         return (values - self.zero) / (self.one - self.zero)
+
+    def widened(self, scores: Sequence[float] | np.ndarray) -> Normalization:
+        """The map of a learning curve: for a task without fixed references, ``zero`` lowered
+        to the lowest of ``scores`` and ``one`` raised to their highest (NaNs ignored), so
+        that each of them maps into [0, 1]; a map of fixed references (:attr:`fixed`), one
+        not :attr:`defined` or one that holds them already is returned unchanged."""
+        values = np.asarray(scores, float)
+        values = values[np.isfinite(values)]
+        if self.fixed or not self.defined or not len(values):
+            return self
+        zero, one = min(self.zero, float(values.min())), max(self.one, float(values.max()))
+        if (zero, one) == (self.zero, self.one):
+            return self
+        note = "; ".join(filter(None, [self.note, "curve: widened to the curves' range"]))
+        return Normalization(self.task, self.rule, zero, one, self.reference, note)
 
 
 # --------------------------------------------------------------------- the reference files

@@ -1,11 +1,13 @@
 """The report's PNGs, drawn with ``matplotlib.figure.Figure`` (never pyplot, so no backend is
 chosen for the process):
 
-* ``curves_<env>.png``: mean ± s.e. over seeds of the last-100-games score against agent steps;
+* ``curves_<env>.png``: the mean over seeds of the last-100-games score against agent steps,
+  its 95 % percentile-bootstrap CI over seeds shaded (and said so in the legend);
 * ``relative_improvement.png``: each preset's relative improvement over its baseline per env;
 * with intervals, ``performance_profile.png`` (the share of runs × tasks above each normalised
-  score τ) and ``iqm_curve.png`` (the IQM of normalised scores against agent steps), each with
-  its 95 % CI band;
+  score τ) and ``iqm_curve.png`` (the IQM of normalised scores against agent steps, a task
+  without fixed references on its curve's own range, which the plot names), each with its
+  95 % CI band;
 * per ``--metric`` NAME, ``metric_<NAME>.png`` (unsafe characters made ``_``): one panel per
   task, per preset the mean over seeds of the logged column against agent steps with its 95 %
   t-interval band (:mod:`~pome_cli.experiments.report.logged`).
@@ -20,13 +22,14 @@ from typing import Any
 
 import numpy as np
 
+from pome_cli.experiments.report.bootstrap import BOOTSTRAP_REPS, BOOTSTRAP_SEED
 from pome_cli.experiments.report.intervals import Band, Intervals
 from pome_cli.experiments.report.logged import METRIC_POINTS, MetricPlot
 from pome_cli.experiments.report.reading import LAST_GAMES, safe_name
 from pome_cli.experiments.report.statistics import (
     CURVE_POINTS,
     Cell,
-    curve_stats,
+    curve_band,
     improvement,
     paper_improvement,
 )
@@ -45,8 +48,16 @@ def figure_class() -> Any:
     return Figure
 
 
-def plot_curves(figure: Any, cells: list[Cell], env: str, path: Path) -> bool:
-    """Learning curves of one env: one line per preset, mean ± s.e. over finished seeds."""
+CURVE_BAND_LABEL = "shaded: 95 % CI over seeds (percentile bootstrap)"
+"""The legend entry of the learning curves' bands."""
+
+
+def plot_curves(figure: Any, cells: list[Cell], env: str, path: Path, *,
+                reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED) -> bool:
+    """Learning curves of one env: one line per preset, the mean over finished seeds with its
+    95 % percentile-bootstrap CI over seeds (:func:`~.statistics.curve_band`) shaded."""
+    from matplotlib.patches import Patch
+
     mine = [c for c in cells if c.env == env and c.finished]
     if not mine:
         return False
@@ -55,15 +66,20 @@ def plot_curves(figure: Any, cells: list[Cell], env: str, path: Path) -> bool:
     fig = figure(figsize=(7, 4.2))
     ax = fig.subplots()
     for cell in mine:
-        mean, se = curve_stats(cell.finished, grid)
-        line = ax.plot(grid, mean, label=f"{cell.preset} ({len(cell.finished)} seeds)")[0]
-        ax.fill_between(grid, mean - np.nan_to_num(se), mean + np.nan_to_num(se),
-                        color=line.get_color(), alpha=0.2, linewidth=0)
+        mean, lo, hi = curve_band(cell.finished, grid, reps, seed)
+        n = len(cell.finished)
+        line = ax.plot(grid, mean, label=f"{cell.preset} ({n} seed{'s' if n != 1 else ''})")[0]
+        banded = np.isfinite(lo) & np.isfinite(hi)
+        ax.fill_between(grid, np.where(banded, lo, mean), np.where(banded, hi, mean),
+                        where=banded, color=line.get_color(), alpha=0.2, linewidth=0)
+    handles, _ = ax.get_legend_handles_labels()
+    handles.append(Patch(color="grey", alpha=0.3, linewidth=0, label=CURVE_BAND_LABEL))
     ax.set_xlabel("agent steps")
     ax.set_ylabel(f"score (mean of the last {LAST_GAMES} games)")
-    ax.set_title(f"{env}: mean ± s.e. over seeds")
+    ax.set_title(f"{env}: mean over seeds, 95 % bootstrap CI ({reps:,} reps, seed {seed})",
+                 fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(handles=handles, fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return True
@@ -132,22 +148,32 @@ def _plot_bands(figure: Any, bands: dict[str, Band], intervals: Intervals, path:
     return True
 
 
+def task_count(n: int) -> str:
+    """``"1 task"``, ``"3 tasks"``."""
+    return f"{n} task{'s' if n != 1 else ''}"
+
+
 def plot_profile(figure: Any, intervals: Intervals, path: Path) -> bool:
     """The performance profiles of the presets, with their 95 % CI bands."""
     return _plot_bands(
         figure, intervals.profile, intervals, path, xlabel="normalised score τ",
         ylabel="fraction of runs with score > τ",
-        title=f"Performance profile over {len(intervals.tasks)} tasks (95% stratified "
+        title=f"Performance profile over {task_count(len(intervals.tasks))} (95% stratified "
               f"bootstrap CI, {intervals.reps} reps)")
 
 
 def plot_iqm_curve(figure: Any, intervals: Intervals, path: Path) -> bool:
-    """The IQM sample-efficiency curves of the presets, with their 95 % CI bands."""
+    """The IQM sample-efficiency curves of the presets, with their 95 % CI bands; the title
+    names the tasks whose curve is normalised on its own range (no fixed reference)."""
+    title = (f"IQM over {task_count(len(intervals.tasks))} (95% stratified bootstrap CI, "
+             f"{intervals.reps} reps)")
+    widened = intervals.widened_tasks
+    if widened:
+        title += (f"\n{', '.join(widened)}: no fixed reference, so normalised to the range "
+                  "of the curves drawn (within [0, 1])")
     return _plot_bands(
         figure, intervals.curve, intervals, path, xlabel="agent steps",
-        ylabel=f"IQM of normalised score (last {LAST_GAMES} games)",
-        title=f"IQM over {len(intervals.tasks)} tasks (95% stratified bootstrap CI, "
-              f"{intervals.reps} reps)")
+        ylabel=f"IQM of normalised score (last {LAST_GAMES} games)", title=title)
 
 
 PANEL_COLUMNS = 3
@@ -187,9 +213,11 @@ def plot_metric(figure: Any, plot: MetricPlot, presets: list[str], path: Path) -
 
 
 def write_plots(cells: list[Cell], out: Path, intervals: Intervals | None = None,
-                metrics: list[MetricPlot] | None = None) -> list[Path]:
-    """The PNGs of the report (``metrics``: the ``--metric`` plots to draw); none (with a
-    warning) without matplotlib."""
+                metrics: list[MetricPlot] | None = None, *, reps: int | None = None,
+                seed: int | None = None) -> list[Path]:
+    """The PNGs of the report (``metrics``: the ``--metric`` plots to draw; ``reps`` and
+    ``seed``: the learning curves' bootstrap, by default :data:`BOOTSTRAP_REPS` and
+    :data:`BOOTSTRAP_SEED`); none (with a warning) without matplotlib."""
     figure = figure_class()
     if figure is None:
         print('warning: matplotlib is not installed, so no plots were written: '
@@ -200,7 +228,9 @@ def write_plots(cells: list[Cell], out: Path, intervals: Intervals | None = None
     files = []
     for env in dict.fromkeys(c.env for c in cells):
         path = plots / f"curves_{safe_name(env)}.png"
-        if plot_curves(figure, cells, env, path):
+        if plot_curves(figure, cells, env, path,
+                       reps=BOOTSTRAP_REPS if reps is None else reps,
+                       seed=BOOTSTRAP_SEED if seed is None else seed):
             files.append(path)
     path = plots / "relative_improvement.png"
     if plot_improvement(figure, cells, path):

@@ -1,6 +1,6 @@
 """The report's point statistics: per (env, preset) the mean final score over the finished
 seeds and its standard error, each preset against its env's baseline (win counts, relative
-improvement), and the rolling learning curves.
+improvement), and the rolling learning curves with their bands over seeds.
 
 * For each (env, preset): the mean over the finished seeds, the standard error
   ``std(ddof=1) / sqrt(n)`` (undefined with one seed). Runs that are not finished
@@ -9,6 +9,10 @@ improvement), and the rolling learning curves.
   is compared with it: win counts "A > B on W of N", and the relative improvement
   ``100 · (A − B) / max(|B|, 1)`` in percent (the floor of 1 keeps games whose baseline
   scores 0 finite).
+* The learning curves: per seed the mean score of its last 100 games at each step of a common
+  grid; over seeds their mean and a 95 % percentile bootstrap CI (the seeds resampled at each
+  step, :data:`~pome_cli.experiments.report.bootstrap.BOOTSTRAP_REPS` replications, a NumPy
+  generator seeded with the report's bootstrap seed).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pome_cli.experiments.report.bootstrap import BOOTSTRAP_REPS, BOOTSTRAP_SEED, CONFIDENCE
 from pome_cli.experiments.report.reading import LAST_GAMES, RunData
 from pome_cli.experiments.report.reference import PRESET_COLUMNS, paper_table
 
@@ -173,14 +178,33 @@ def rolling_curve(run: RunData, grid: np.ndarray) -> np.ndarray:
         return np.where(count > 0, (cum[end] - cum[start]) / np.maximum(count, 1), np.nan)
 
 
-def curve_stats(runs: list[RunData], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard error over seeds of :func:`rolling_curve` (NaN where undefined)."""
-    curves = np.stack([rolling_curve(r, grid) for r in runs])
-    n = np.sum(np.isfinite(curves), axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        total = np.nansum(curves, axis=0)
-        mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
-        dev = np.nansum((curves - mean) ** 2, axis=0)
-        se = np.where(n > 1, np.sqrt(dev / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1)),
-                      np.nan)
-    return mean, se
+def seed_band(curves: np.ndarray, reps: int, seed: int,
+              confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and its percentile-bootstrap CI at each point of a seeds × points
+    array: at each point, the seeds with a value there (NaN: none yet) are resampled with
+    replacement ``reps`` times, and the band is the ``(1 ∓ confidence) / 2`` quantiles of the
+    resampled means. The draws come from ``numpy.random.default_rng(seed)``, point after
+    point, so the band is the same on every call. NaN band where fewer than 2 seeds have a
+    value (nothing to resample), NaN mean where none has."""
+    curves = np.atleast_2d(np.asarray(curves, float))
+    rng = np.random.default_rng(seed)
+    points = curves.shape[1]
+    mean, lo, hi = (np.full(points, np.nan) for _ in range(3))
+    tails = 100.0 * np.array([(1.0 - confidence) / 2, (1.0 + confidence) / 2])
+    for j in range(points):
+        values = curves[np.isfinite(curves[:, j]), j]
+        if len(values) == 0:
+            continue
+        mean[j] = values.mean()
+        if len(values) < 2:
+            continue
+        means = values[rng.integers(0, len(values), size=(reps, len(values)))].mean(axis=1)
+        lo[j], hi[j] = np.percentile(means, tails)
+    return mean, lo, hi
+
+
+def curve_band(runs: list[RunData], grid: np.ndarray, reps: int = BOOTSTRAP_REPS,
+               seed: int = BOOTSTRAP_SEED) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds of :func:`rolling_curve` at each grid step and its 95 % percentile
+    bootstrap CI over seeds (:func:`seed_band`)."""
+    return seed_band(np.stack([rolling_curve(r, grid) for r in runs]), reps, seed)

@@ -16,7 +16,6 @@ every run finished (warnings or not) and 1 when some failed.
 from __future__ import annotations
 
 import contextlib
-import math
 import signal
 import sys
 import threading
@@ -29,6 +28,7 @@ from pome_cli.experiments.sweep.estimate import (
     count,
     dry_run,
     finished_count,
+    steps_done,
     steps_left,
     summary_line,
 )
@@ -37,7 +37,7 @@ from pome_cli.experiments.sweep.lock import sweep_lock
 from pome_cli.experiments.sweep.options import SweepOptions, check_options
 from pome_cli.experiments.sweep.outcome import classify_ray_error, settle, should_retry
 from pome_cli.experiments.sweep.plan import RunSpec, build_plan
-from pome_cli.experiments.sweep.progress import SweepProgress
+from pome_cli.experiments.sweep.progress import SweepProgress, SweepRate
 from pome_cli.experiments.sweep.ray_backend import (
     check_reachable,
     concurrency,
@@ -54,6 +54,9 @@ from pome_cli.runs.run_state import run_progress
 class SweepDriver:
     """Keeps up to ``max_concurrent`` runs in flight as Ray tasks and records their states.
 
+    Each poll reads the steps of the runs in flight from their ``metrics.csv`` and shows the
+    sweep's aggregate rate (``rate``, a :class:`~.progress.SweepRate`) and ETA.
+
     ``tries`` counts each run's attempts in this invocation: a run whose attempt dies is
     submitted again while it has had at most ``max_retries`` + 1 of them.
     """
@@ -62,7 +65,8 @@ class SweepDriver:
 
     def __init__(self, record: SweepRecord, specs: list[RunSpec], jobs: dict[str, dict],
                  submit: Callable[[dict[str, Any]], Any], ray: Any, max_concurrent: int,
-                 progress: SweepProgress, max_retries: int = 0) -> None:
+                 progress: SweepProgress, max_retries: int = 0,
+                 rate: SweepRate | None = None) -> None:
         self.record = record
         self.specs = specs
         self.jobs = jobs
@@ -71,8 +75,8 @@ class SweepDriver:
         self.max_concurrent = max_concurrent
         self.progress = progress
         self.max_retries = max_retries
+        self.rate = rate if rate is not None else SweepRate()
         self.inflight: dict[Any, str] = {}
-        self.live: dict[str, tuple[int, float]] = {}
         self.tries: dict[str, int] = {}
         self._last_save = 0.0
 
@@ -123,7 +127,6 @@ class SweepDriver:
     def _finish(self, key: str, ref: Any) -> None:
         entry = self.record.runs[key]
         result = settle(self._outcome(key, ref), RunLayout(self.record.out / key).is_finished())
-        self.live.pop(key, None)
         if result.get("action") == "skip":  # finished before the task started: no attempt
             entry["attempts"] = max(0, int(entry["attempts"]) - 1)
         else:
@@ -171,12 +174,10 @@ class SweepDriver:
     def poll(self, force: bool = False) -> None:
         """Reads the progress of the runs in flight, updates the display, saves now and then."""
         for key in self.inflight.values():
-            steps, sps = run_progress(self.record.out / key)
-            self.live[key] = (steps, sps)
-            self.record.runs[key]["steps"] = steps
-        agg = sum(sps for _, sps in self.live.values() if math.isfinite(sps))
-        eta = steps_left(self.record) / agg if agg > 0 else float("nan")
-        self.progress.update(self.record.counts(), agg, eta, force=force)
+            self.record.runs[key]["steps"] = run_progress(self.record.out / key)[0]
+        sps = self.rate.update(steps_done(self.record))
+        eta = steps_left(self.record) / sps if sps else None
+        self.progress.update(self.record.counts(), sps, eta, force=force)
         if time.monotonic() - self._last_save >= self.SAVE_EVERY:
             self._last_save = time.monotonic()
             self.record.save()

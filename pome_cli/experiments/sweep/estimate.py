@@ -26,6 +26,13 @@ def steps_left(record: SweepRecord) -> int:
                if r["state"] != "finished")
 
 
+def steps_done(record: SweepRecord) -> int:
+    """Agent steps that the sweep's runs have taken (a finished run's total; the others' as
+    last read from their ``metrics.csv``)."""
+    return sum(r["total_steps"] if r["state"] == "finished" else min(r["steps"], r["total_steps"])
+               for r in record.runs.values())
+
+
 def finished_count(record: SweepRecord) -> str:
     """``"3 finished"``, or ``"3 finished (1 with warnings)"`` when some have a warning."""
     n, warned = record.counts()["finished"], len(record.warnings())
