@@ -59,6 +59,10 @@ class BackgroundFit:
     :meth:`submit` starts a fit; :meth:`join` waits for it, writes its loss and seconds into
     the info dict given to :meth:`submit` (``model_train_loss``, ``model_train_time_s``) and
     returns them. An exception raised by the fit is raised again by :meth:`join`.
+
+    A Ctrl-C (``KeyboardInterrupt``) while :meth:`join` waits leaves the fit in flight (its
+    thread goes on changing the model): a later :meth:`join` waits for it and hands its
+    result over, and :meth:`submit` refuses a new fit until then.
     """
 
     def __init__(self) -> None:
@@ -93,19 +97,27 @@ class BackgroundFit:
         self.submit(lambda: trainer.fit(copy), info)
 
     def join(self) -> ModelFit | None:
-        """Waits for the fit in flight and returns its result (``None``: none in flight)."""
+        """Waits for the fit in flight and returns its result (``None``: none in flight).
+        Interrupted while it waits, the fit stays in flight."""
         future, info = self._future, self._info
         if future is None:
             return None
+        try:
+            fitted = future.result()
+        except BaseException as exc:
+            if future.done() and future.exception() is exc:  # the fit's own error: it is over
+                self._future = self._info = None
+            raise
         self._future = self._info = None
-        return future.result().fill(info)
+        return fitted.fill(info)
 
     def close(self) -> None:
-        """Joins the fit in flight (its exception, if any, is raised) and stops the thread."""
+        """Joins the fit in flight (its exception, if any, is raised) and stops the thread;
+        interrupted while it waits, it leaves both as they are (close again to finish)."""
         try:
             self.join()
         finally:
-            if self._executor is not None:
+            if self._future is None and self._executor is not None:
                 self._executor.shutdown(wait=True)
                 self._executor = None
 

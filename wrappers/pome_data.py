@@ -77,11 +77,15 @@ class Rollout:
     forced: torch.Tensor | None = None
 
     def clone(self) -> Rollout:
-        """A copy whose tensors share no memory with this rollout's."""
-        return Rollout(**{
-            f.name: None if getattr(self, f.name) is None else getattr(self, f.name).clone()
-            for f in fields(self)
-        })
+        """A copy whose tensors share no memory with this rollout's.
+
+        Tensors that view one storage here (``next_obs`` the rows of ``obs`` after the first,
+        as a recorder makes them) view one copy of it in the clone: the span of the storage
+        they cover is copied once, where it is no larger than the tensors together.
+        """
+        tensors = {f.name: getattr(self, f.name) for f in fields(self)}
+        copies = _clone_keeping_views({k: t for k, t in tensors.items() if t is not None})
+        return Rollout(**{name: copies.get(name) for name in tensors})
 
     @property
     def decisions(self) -> torch.Tensor:
@@ -120,6 +124,34 @@ class Rollout:
                 f"next_obs has shape {tuple(self.next_obs.shape)}, obs "
                 f"{tuple(self.obs.shape)}"
             )
+
+
+def _clone_keeping_views(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Copies of ``tensors``; those that view one storage with one dtype view one copy of the
+    span they cover (each its own copy where that span is larger than they are together)."""
+    groups: dict[tuple[Any, ...], list[str]] = {}
+    for name, tensor in tensors.items():
+        key = (tensor.untyped_storage().data_ptr(), tensor.device, tensor.dtype)
+        groups.setdefault(key if tensor.numel() > 0 else (name,), []).append(name)
+    copies: dict[str, torch.Tensor] = {}
+    for names in groups.values():
+        views = [tensors[name] for name in names]
+        spans = [_storage_span(view) for view in views]
+        start, end = min(s for s, _ in spans), max(e for _, e in spans)
+        if len(views) == 1 or end - start > sum(view.numel() for view in views):
+            copies.update((name, view.clone()) for name, view in zip(names, views, strict=True))
+            continue
+        base = views[0].as_strided((end - start,), (1,), start).clone()
+        for name, view in zip(names, views, strict=True):
+            copies[name] = base.as_strided(view.shape, view.stride(), view.storage_offset() - start)
+    return copies
+
+
+def _storage_span(tensor: torch.Tensor) -> tuple[int, int]:
+    """The elements ``[first, last + 1)`` of its storage that a non-empty tensor reads."""
+    first = tensor.storage_offset()
+    return first, first + sum((n - 1) * s for n, s in zip(tensor.shape, tensor.stride(),
+                                                          strict=True)) + 1
 
 
 @dataclass

@@ -71,11 +71,16 @@ from wrappers.background_fit import ModelFit
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.pome_data import Rollout
 
-__all__ = ["ProcessFit"]
+__all__ = ["FitWorkerDied", "ProcessFit"]
 
 SETTINGS = ("epochs", "minibatches", "loss_coef", "max_grad_norm", "autocast_dtype",
             "obs_scale", "objective")
 """The trainer's settings sent with each fit (the learning rate is in its state)."""
+
+
+class FitWorkerDied(RuntimeError):
+    """The model-fit worker process ended (killed, out of memory) with a fit in flight or
+    being sent: the fit is lost."""
 
 
 class ProcessFit:
@@ -88,9 +93,20 @@ class ProcessFit:
 
     A fit that raises in the worker is raised again by :meth:`join` when the exception can be
     pickled, else as a :class:`RuntimeError` that carries the worker's traceback. A worker
-    that dies is a :class:`RuntimeError` at the join. The worker ignores SIGINT (the caller
-    decides when to stop; it is started with SIGINT ignored, so that a Ctrl-C while it starts
-    passes it by too), and it exits when its pipe closes.
+    that dies is a :class:`FitWorkerDied` at the join (or at the next :meth:`fit`); the fit
+    is lost, and the next :meth:`fit` starts a new worker.
+
+    A Ctrl-C (``KeyboardInterrupt``) while :meth:`join` waits leaves the fit in flight: a
+    later :meth:`join` (or :meth:`close`) completes it and loads it into the trainer, and
+    :meth:`fit` refuses a new one until then. Once the reply has arrived, the join reads and
+    loads it with SIGINT held back, and the signal is delivered after it. A Ctrl-C while
+    :meth:`fit` sends the rollout stops the worker (its message is cut off): no fit is in
+    flight, and the next :meth:`fit` starts a new worker.
+
+    The worker ignores SIGINT (the caller decides when to stop) and exits when its pipe
+    closes. It is started with SIGINT blocked in this thread, which it inherits until it has
+    set its handler; a Ctrl-C while it starts reaches this process once the start has
+    returned, and :meth:`fit` then stops the new worker (it has no model yet) and raises it.
 
     Args:
         threads: the worker's torch intra-op threads; ``None``: this process's count at the
@@ -125,38 +141,51 @@ class ProcessFit:
 
         Raises:
             RuntimeError: a fit is still in flight (join it first).
+            FitWorkerDied: the worker has died.
             TypeError: the worker cannot be built: the model cannot be pickled (a model
                 class defined inside a function, for example).
         """
         if self._trainer is not None:
             raise RuntimeError("a model fit is already in flight; join() it first")
         conn = self._connection(trainer)
-        message = {
+        data = _dump({
             "state": trainer.state_dict(),
             "settings": {name: getattr(trainer, name) for name in SETTINGS},
             "rollout": {f.name: getattr(rollout, f.name) for f in fields(rollout)},
-        }
+        })
+        self._trainer, self._info = trainer, info  # in flight once the message is sent
         try:
-            conn.send_bytes(_dump(message))
+            conn.send_bytes(data)
         except (BrokenPipeError, ConnectionResetError, EOFError) as exc:
             message = self._died()
             self._stop()
-            raise RuntimeError(message) from exc
-        self._trainer, self._info = trainer, info
+            raise FitWorkerDied(message) from exc
+        except BaseException:  # interrupted mid-message: the worker's stream is cut
+            self._stop(kill=True)
+            raise
 
     def join(self) -> ModelFit | None:
         """Waits for the fit in flight, loads its state into the trainer and returns its
-        result (``None``: none in flight)."""
+        result (``None``: none in flight). Interrupted while it waits, the fit stays in
+        flight.
+
+        Raises:
+            FitWorkerDied: the worker died before it replied.
+        """
         trainer, info, conn = self._trainer, self._info, self._conn
         if trainer is None or conn is None:
             return None
-        self._trainer = self._info = None
-        try:
-            reply = _load(conn.recv_bytes())
-        except (EOFError, ConnectionResetError, OSError) as exc:
-            message = self._died()
-            self._stop()
-            raise RuntimeError(message) from exc
+        conn.poll(None)  # the wait: a Ctrl-C here leaves the reply unread, the fit in flight
+        with _sigint_deferred():  # the reply is read and loaded whole, or not at all
+            try:
+                reply = _load(conn.recv_bytes())
+            except (EOFError, ConnectionResetError, OSError) as exc:
+                message = self._died()
+                self._stop()
+                raise FitWorkerDied(message) from exc
+            self._trainer = self._info = None
+            if "error" not in reply:
+                trainer.load_state_dict(reply["state"])
         if "error" in reply:
             error = reply["error"]
             try:
@@ -166,15 +195,16 @@ class ProcessFit:
             if isinstance(exc, BaseException):
                 raise exc
             raise RuntimeError(f"the model's fit failed in its process:\n{error['traceback']}")
-        trainer.load_state_dict(reply["state"])
         return ModelFit(float(reply["loss"]), float(reply["seconds"])).fill(info)
 
     def close(self) -> None:
-        """Joins the fit in flight (its exception, if any, is raised) and stops the worker."""
+        """Joins the fit in flight (its exception, if any, is raised) and stops the worker;
+        interrupted while it waits, it leaves both as they are (close again to finish)."""
         try:
             self.join()
         finally:
-            self._stop()
+            if self._trainer is None:
+                self._stop()
 
     # ------------------------------------------------------------------ the worker
     def _connection(self, trainer: DynamicsModelTrainer) -> Connection:
@@ -196,19 +226,32 @@ class ProcessFit:
         process = context.Process(
             target=_serve, args=(theirs, threads), name="pome-fit", daemon=True
         )
-        with _sigint_ignored():  # inherited: a Ctrl-C while the worker starts passes it by
-            process.start()
-        theirs.close()
-        ours.send_bytes(payload)
-        self._process, self._conn = process, ours
+        try:
+            with _sigint_deferred():  # a Ctrl-C while the worker starts: delivered after it
+                process.start()
+                theirs.close()
+                self._process, self._conn = process, ours
+            ours.send_bytes(payload)
+        except (BrokenPipeError, ConnectionResetError) as exc:
+            message = self._died()
+            self._stop()
+            raise FitWorkerDied(message) from exc
+        except BaseException:  # interrupted before the worker has its model: it is stopped
+            self._stop(kill=True)
+            raise
         return ours
 
-    def _stop(self) -> None:
+    def _stop(self, *, kill: bool = False) -> None:
+        """Closes the pipe, which ends the worker, and waits for it (``kill``: kills it
+        first). A fit in flight is dropped."""
         conn, process = self._conn, self._process
         self._conn = self._process = None
+        self._trainer = self._info = None
         if conn is not None:
             conn.close()  # the worker's recv ends: it exits
         if process is not None:
+            if kill:
+                process.kill()
             process.join(timeout=30)
             if process.is_alive():
                 process.kill()
@@ -223,18 +266,29 @@ class ProcessFit:
 
 
 @contextlib.contextmanager
-def _sigint_ignored() -> Iterator[None]:
-    """SIGINT ignored in this process for the block (from the main thread; elsewhere the
-    handler cannot be changed and is left as it is). A process started meanwhile inherits
-    the ignored signal, and Python keeps it ignored."""
+def _sigint_deferred() -> Iterator[None]:
+    """SIGINT held back for the block and delivered after it, to the handler of before (from
+    the main thread, where Python runs its handlers; elsewhere the block runs as it is).
+
+    The signal is blocked in this thread, so a process started meanwhile inherits it blocked;
+    one that reaches another thread of this process meanwhile is noted by a handler of the
+    block's and raised again after it."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.getsignal(signal.SIGINT)
+    noted: list[int] = []
+    if previous is not None:  # None: a handler not set from Python, which cannot be restored
+        signal.signal(signal.SIGINT, lambda signum, frame: noted.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # one held back arrives: noted
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        if noted:
+            signal.raise_signal(signal.SIGINT)
 
 
 def _dump(obj: Any) -> bytes:
@@ -250,7 +304,8 @@ def _load(data: bytes) -> Any:
 def _serve(conn: Connection, threads: int) -> None:
     """The worker: builds the trainer from the first message, then fits one rollout per
     message until the pipe closes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C held back since the start is dropped
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     torch.set_num_threads(threads)
     try:
         build = pickle.loads(conn.recv_bytes())

@@ -15,14 +15,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from wrappers.background_fit import BackgroundFit, ModelFit
-from wrappers.choices import MODEL_FITS
+from wrappers.background_fit import ModelFit
+from wrappers.deferred_fit import DeferredFit
 from wrappers.model_trainer import DynamicsModelTrainer, shuffle_generator
 from wrappers.pome_data import Rollout
-from wrappers.process_fit import ProcessFit
 from wrappers.validation import (
     check_autocast_dtype,
-    check_choice,
     check_int,
     check_module,
     check_non_negative,
@@ -62,7 +60,8 @@ class WrapperState:
 
     With ``model_fit="background"`` the model's fit on a rollout runs on a thread of its own
     (:class:`~wrappers.background_fit.BackgroundFit`), with ``"process"`` in a worker process
-    (:class:`~wrappers.process_fit.ProcessFit`), until it is joined: a trainer setting
+    (:class:`~wrappers.process_fit.ProcessFit`; both through
+    :class:`~wrappers.deferred_fit.DeferredFit`), until it is joined: a trainer setting
     changed meanwhile is kept and handed to the trainer after the fit (it applies to the next
     fit, as it would in sequence), and :meth:`state_dict` and :meth:`load_state_dict` join the
     fit first.
@@ -84,12 +83,8 @@ class WrapperState:
     ) -> None:
         """Checks and keeps the settings (before the trainer exists)."""
         self.trainer = None
-        self.model_fit = check_choice("model_fit", model_fit, MODEL_FITS)
-        self._fits: BackgroundFit | ProcessFit = (
-            ProcessFit() if model_fit == "process" else BackgroundFit()
-        )
-        self._pending_settings: dict[str, Any] = {}
-        """Trainer settings changed while a fit was in flight: ``attribute → value``."""
+        self._fits = DeferredFit(model_fit)
+        self.model_fit = self._fits.mode
         self.model_epochs = model_epochs
         self.model_minibatches = model_minibatches
         self.model_loss_coef = model_loss_coef
@@ -134,37 +129,29 @@ class WrapperState:
         """Starts the update of :meth:`_train_model` on a copy of the rollout, on the fit's
         thread or in its process; ``info`` gets its ``model_train_loss`` and
         ``model_train_time_s`` when it is joined (NaN until then)."""
-        info["model_train_loss"] = info["model_train_time_s"] = float("nan")
         if self.trainer is None:
+            info["model_train_loss"] = info["model_train_time_s"] = float("nan")
             return
-        self._fits.fit(self.trainer, rollout, info)  # on a copy of the rollout
+        self._fits.start(self.trainer, rollout, info)
 
     def wait_model_fit(self) -> ModelFit | None:
         """Waits for the model's fit in flight (``"background"`` or ``"process"``), fills its
         rollout's ``info`` with its loss and seconds and returns them; ``None`` when no fit is
-        in flight. Call it before reading the model or its optimizer from outside."""
-        result = self._fits.join()
-        for attr, value in self._pending_settings.items():
-            setattr(self.trainer, attr, value)
-        self._pending_settings.clear()
-        return result
+        in flight. Call it before reading the model or its optimizer from outside.
+        Interrupted while it waits (``KeyboardInterrupt``), the fit stays in flight, and the
+        next call waits for it."""
+        return self._fits.join()
 
     def _trainer_setting(self, attr: str) -> Any:
         """A trainer setting as set last (a pending one, while a fit is in flight)."""
-        if attr in self._pending_settings:
-            return self._pending_settings[attr]
-        return getattr(self.trainer, attr)
+        return self._fits.setting(self.trainer, attr)
 
     def _set_trainer_setting(self, attr: str, value: Any) -> None:
         """Sets a trainer setting now, or after the fit in flight."""
-        if self._fits.in_flight:
-            self._pending_settings[attr] = value
-        else:
-            setattr(self.trainer, attr, value)
+        self._fits.set(self.trainer, attr, value)
 
     def close_model_fit(self) -> None:
         """Joins the fit in flight and stops its thread or process."""
-        self.wait_model_fit()
         self._fits.close()
 
     # ------------------------------------------------------------------ settings

@@ -30,6 +30,7 @@ from pome_cli.runs.run_dir import (
 )
 from pome_cli.runs.run_logger import RunLogger
 from pome_cli.runs.runtime import StopFlag, resolve_device, torch_threads
+from wrappers.process_fit import FitWorkerDied
 
 
 def start_run(
@@ -218,6 +219,10 @@ def _train(trainer: PPOTrainer, path: Path, *, run_name: str, resume_step: int |
             file=sys.stderr,
         )
         return 128 + int(signal.SIGINT)
+    except FitWorkerDied as exc:
+        print(f"error: {exc}, and the dynamics model's fit with it; continue from the last "
+              f"checkpoint with: pome run --resume {path}", file=sys.stderr)
+        return 1
     finally:
         stop.uninstall()
         logger.close()

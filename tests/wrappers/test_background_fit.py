@@ -167,10 +167,10 @@ def in_process() -> Iterator[tuple[PomeVectorWrapper, ProcessFit]]:
     """A ``model_fit="process"`` wrapper after one rollout (its fit in flight), and its
     :class:`ProcessFit`; closed after the test."""
     wrapper = _wrapper("process")
-    fits = wrapper._fits
-    assert isinstance(fits, ProcessFit)
     try:
         _rollouts(wrapper, 1)
+        fits = wrapper._fits.runner
+        assert isinstance(fits, ProcessFit)
         yield wrapper, fits
     finally:
         wrapper.close()
@@ -312,3 +312,23 @@ def test_rollout_clone_shares_no_memory() -> None:
     copy = rollout.clone()
     obs.fill_(7.0)
     assert copy.obs.eq(0).all() and copy.next_obs.eq(0).all() and copy.forced is None
+
+
+def test_rollout_clone_keeps_next_obs_a_view_of_obs() -> None:
+    """The recorder's ``next_obs`` views the rows of ``obs`` after the first: the clone copies
+    those rows once (an Atari rollout's frames are tens of MB), into a storage of its own."""
+    rows = torch.arange(3 * 2 * 4, dtype=torch.float32).reshape(3, 2, 4)
+    step = torch.zeros(2, 2)
+    rollout = Rollout(obs=rows[:2], actions=torch.zeros(2, 2, dtype=torch.long),
+                      rewards=step, next_obs=rows[1:], terminated=step.bool(),
+                      truncated=step.bool(), valid=step.bool(), values=step.clone())
+    copy = rollout.clone()
+    assert torch.equal(copy.obs, rollout.obs) and torch.equal(copy.next_obs, rollout.next_obs)
+    storage = copy.obs.untyped_storage()
+    assert copy.next_obs.untyped_storage().data_ptr() == storage.data_ptr()
+    assert storage.nbytes() == rows.numel() * rows.element_size()  # the rows once
+    assert storage.data_ptr() != rows.untyped_storage().data_ptr()
+    assert copy.rewards.untyped_storage().data_ptr() != copy.values.untyped_storage().data_ptr()
+    copy.next_obs[0].fill_(-1.0)  # one storage: obs's second row is next_obs's first
+    assert copy.obs[1].eq(-1).all() and not rows.eq(-1).any()
+

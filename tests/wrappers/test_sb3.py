@@ -312,7 +312,7 @@ def test_a_deferred_fit_gives_the_inline_numbers(model_fit: str) -> None:
     inline_losses = [logged["pome/model_train_loss"] for logged in after_a.logged]
     deferred_losses = [logged["pome/model_train_loss"] for logged in after_b.logged]
     assert np.isnan(deferred_losses[0]) and deferred_losses[1:] == inline_losses[:-1]
-    assert pome_b._fits is None  # learn's end joined the last fit and stopped its worker
+    assert pome_b._fits.runner is None  # learn's end joined the last fit and stopped its worker
 
 
 def test_a_process_fit_off_the_cpu_is_refused_when_learn_starts(monkeypatch: Any) -> None:

@@ -300,8 +300,8 @@ def test_no_observation_drift_is_logged_without_normalised_observations() -> Non
     pome = PomeCallback(target="model_free")
     _, after = learn(small_ppo(env), pome, 128)
     assert pome.last_obs_norm_drift is None
-    assert np.isnan(after.rollouts[-1]["logged"]["pome/obs_norm_mean_shift"])
-    assert np.isnan(after.rollouts[-1]["logged"]["pome/obs_norm_std_change"])
+    logged = after.rollouts[-1]["logged"]
+    assert "pome/obs_norm_mean_shift" not in logged and "pome/obs_norm_std_change" not in logged
 
 
 # -------------------------------------------------------------------- still refused

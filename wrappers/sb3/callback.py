@@ -10,18 +10,17 @@ from typing import Any
 import numpy as np
 import torch
 from gymnasium import spaces
-from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
-from wrappers.background_fit import BackgroundFit, ModelFit
-from wrappers.choices import MODEL_FITS, MODEL_OBJECTIVES
+from wrappers.background_fit import ModelFit
+from wrappers.choices import MODEL_OBJECTIVES
+from wrappers.deferred_fit import DeferredFit
 from wrappers.model_trainer import DynamicsModelTrainer
 from wrappers.models import default_dynamics_model, observation_scale
 from wrappers.pome_core import TARGETS, compute_pome
 from wrappers.pome_data import PomeResult, Rollout
-from wrappers.process_fit import ProcessFit
 from wrappers.recorder import RolloutRecorder
 from wrappers.sb3 import support
 from wrappers.validation import (
@@ -106,7 +105,7 @@ class PomeCallback(BaseCallback):
     the drift of its observation statistics over the rollout, ``μ, σ²`` at its start against
     its end, in units of the starting ``σ = sqrt(σ² + ε)``: ``pome/obs_norm_mean_shift``
     (``max_d |μ_end − μ_start| / σ_start``) and ``pome/obs_norm_std_change``
-    (``max_d |σ_end / σ_start − 1|``); NaN without it.
+    (``max_d |σ_end / σ_start − 1|``); not logged without it.
 
     Args:
         alpha: the bonus coefficient ``α >= 0``.
@@ -186,8 +185,8 @@ class PomeCallback(BaseCallback):
         self.clip_bonus = check_bool("clip_bonus", clip_bonus)
         self.model_objective = check_choice("model_objective", model_objective, MODEL_OBJECTIVES)
         self.seed = seed
-        self.model_fit = check_choice("model_fit", model_fit, MODEL_FITS)
-        self._fits: BackgroundFit | ProcessFit | None = None
+        self._fits = DeferredFit(model_fit)
+        self.model_fit = self._fits.mode
         self.dynamics_model: nn.Module | None = dynamics_model
         self.trainer: DynamicsModelTrainer | None = None
         self.last_result: PomeResult | None = None
@@ -253,16 +252,15 @@ class PomeCallback(BaseCallback):
                 f"PomeCallback recorded {recorder.t} of the rollout's {recorder.num_steps} steps"
             )
         previous_fit = self.wait_model_fit()  # this rollout's bonuses need the fitted model
-        rollout = self._rollout(buffer)
+        rollout = support.buffer_rollout(recorder, buffer, self.locals, algo.policy)
         progress = support.progress_remaining(algo)
-        alpha = self._alpha_at(progress)
         result = compute_pome(
             rollout,
-            value_fn=self._values,
+            value_fn=lambda obs: support.tensor_values(algo.policy, obs),
             dynamics_model=self.dynamics_model,
             gamma=float(algo.gamma),
             gae_lambda=float(algo.gae_lambda),
-            alpha=alpha,
+            alpha=support.scheduled(self.alpha_schedule, progress, self.alpha),
             target=self.target,
             obs_scale=observation_scale(algo.observation_space),
             clip_bonus=self.clip_bonus,
@@ -283,7 +281,7 @@ class PomeCallback(BaseCallback):
                 result.model_train_loss = float(self.trainer.fit(rollout))
                 result.model_train_time_s = time.perf_counter() - started
             else:
-                self._submit_fit(rollout)
+                self._fits.start(self.trainer, rollout, {})  # on a copy of the rollout
         self._log(result, previous_fit)
         self._recorder = None
 
@@ -293,23 +291,16 @@ class PomeCallback(BaseCallback):
         self.close_model_fit()
 
     # ------------------------------------------------------------------ the deferred fit
-    def _submit_fit(self, rollout: Rollout) -> None:
-        assert self.trainer is not None
-        if self._fits is None:
-            self._fits = ProcessFit() if self.model_fit == "process" else BackgroundFit()
-        self._fits.fit(self.trainer, rollout, {})  # on a copy of the rollout
-
     def wait_model_fit(self) -> ModelFit | None:
         """Waits for the model's fit in flight (``model_fit`` ``"background"`` or
         ``"process"``) and returns its loss and seconds; ``None`` when none is in flight. Call
-        it before reading the model or its optimizer from outside during ``learn``."""
-        return None if self._fits is None else self._fits.join()
+        it before reading the model or its optimizer from outside during ``learn``.
+        Interrupted while it waits, the fit stays in flight, and the next call waits for it."""
+        return self._fits.join()
 
     def close_model_fit(self) -> None:
         """Joins the fit in flight and stops its thread or process."""
-        fits, self._fits = self._fits, None
-        if fits is not None:
-            fits.close()
+        self._fits.close()
 
     # -------------------------------------------------------------------- checkpointing
     def state_dict(self) -> dict[str, Any]:
@@ -391,50 +382,9 @@ class PomeCallback(BaseCallback):
             self.trainer.load_state_dict(self._pending_trainer)
             self._pending_trainer = None
 
-    def _alpha_at(self, progress: float) -> float:
-        if callable(self.alpha_schedule):
-            return float(self.alpha_schedule(progress))
-        if self.alpha_schedule == "linear":
-            return self.alpha * progress
-        return self.alpha
-
     def _model_lr_at(self, progress: float) -> float:
-        if self.model_lr is None:
-            return float(self.model.lr_schedule(progress))
-        if callable(self.model_lr):
-            return float(self.model_lr(progress))
-        return float(self.model_lr)
-
-    def _values(self, obs: torch.Tensor) -> torch.Tensor:
-        """``V`` of float observations in observation units, through SB3's preprocessing."""
-        policy = self.model.policy
-        with torch.no_grad():
-            return policy.predict_values(obs.to(policy.device)).reshape(-1).float()
-
-    def _rollout(self, buffer: RolloutBuffer) -> Rollout:
-        """The recorded rollout as a :class:`wrappers.Rollout` on the policy's device, with
-        ``V(s_t)`` from the buffer, SB3's last values and ``V(final obs)``."""
-        recorder = self._recorder
-        assert recorder is not None
-        k, n = recorder.num_steps, recorder.num_envs
-        values = np.zeros((k + 1, n), dtype=np.float32)
-        values[:k] = np.asarray(buffer.values, dtype=np.float32).reshape(k, n)
-        last_values = self.locals.get("values")
-        if isinstance(last_values, torch.Tensor) and last_values.numel() == n:
-            values[k] = last_values.detach().to("cpu", torch.float32).numpy().reshape(n)
-        else:
-            values[k] = self._values_np(recorder.obs[k])
-        return recorder.rollout(
-            self.model.policy.device, values=lambda obs: values, final_values=self._values_np
-        )
-
-    def _values_np(self, obs: np.ndarray) -> np.ndarray:
-        """``V`` of a batch of raw observations, converted as SB3 does (``obs_to_tensor``)."""
-        policy = self.model.policy
-        tensor = policy.obs_to_tensor(obs)[0]
-        with torch.no_grad():
-            values = policy.predict_values(tensor)
-        return values.detach().to("cpu", torch.float32).numpy().reshape(-1)
+        schedule = self.model.lr_schedule if self.model_lr is None else self.model_lr
+        return support.scheduled(schedule, progress)
 
     def _log(self, result: PomeResult, previous_fit: ModelFit | None) -> None:
         record = self.logger.record
@@ -443,6 +393,7 @@ class PomeCallback(BaseCallback):
         if self.model_fit != "inline":  # the previous rollout's fit, joined at this one's end
             record("pome/model_train_loss",
                    float("nan") if previous_fit is None else previous_fit.loss)
-        drift = self.last_obs_norm_drift or {}
-        record("pome/obs_norm_mean_shift", drift.get("mean_shift", float("nan")))
-        record("pome/obs_norm_std_change", drift.get("std_change", float("nan")))
+        drift = self.last_obs_norm_drift
+        if drift is not None:  # VecNormalize(norm_obs=True) only
+            record("pome/obs_norm_mean_shift", drift["mean_shift"])
+            record("pome/obs_norm_std_change", drift["std_change"])

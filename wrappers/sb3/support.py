@@ -3,32 +3,42 @@
 What it supports (:func:`check_supported`, at the start of ``learn``), one step of SB3's
 rollout loop as a :meth:`~wrappers.recorder.RolloutRecorder.record` call
 (:func:`step_record`: SB3's ``VecEnv`` conventions for episode ends and final observations),
-the progress of ``learn`` the schedules read (:func:`progress_remaining`), and the drift of
+the recorded rollout with the values SB3 computed (:func:`buffer_rollout`), the policy's
+values (:func:`tensor_values`, :func:`policy_values`), the progress of
+``learn`` the schedules read (:func:`progress_remaining`, :func:`scheduled`), and the drift of
 ``VecNormalize``'s observation statistics over a rollout (:func:`obs_stats`,
 :func:`obs_norm_drift`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.vec_env import VecNormalize, unwrap_vec_normalize
 
-from wrappers.recorder import FORCED_ACTION_KEY
+from wrappers.pome_data import Rollout
+from wrappers.recorder import FORCED_ACTION_KEY, RolloutRecorder
 
 __all__ = [
+    "buffer_rollout",
     "check_supported",
     "obs_norm_drift",
     "obs_normalizer",
     "obs_stats",
+    "policy_values",
     "progress_remaining",
+    "scheduled",
     "step_record",
+    "tensor_values",
 ]
 
 ObsStats = tuple[np.ndarray, np.ndarray]
@@ -123,6 +133,55 @@ def step_record(loc: dict[str, Any]) -> dict[str, Any]:
         "final_obs": final_obs,
         "forced": forced,
     }
+
+
+def buffer_rollout(
+    recorder: RolloutRecorder, buffer: RolloutBuffer, loc: dict[str, Any],
+    policy: ActorCriticPolicy,
+) -> Rollout:
+    """The recorded rollout as a :class:`wrappers.Rollout` on the policy's device, with
+    ``V(s_t)`` from SB3's buffer, ``V(s_k)`` from ``collect_rollouts``' last ``values`` (its
+    local variables ``loc``) and ``V(final obs)`` of the truncations from the policy."""
+    k, n = recorder.num_steps, recorder.num_envs
+    values = np.zeros((k + 1, n), dtype=np.float32)
+    values[:k] = np.asarray(buffer.values, dtype=np.float32).reshape(k, n)
+    last_values = loc.get("values")
+    if isinstance(last_values, torch.Tensor) and last_values.numel() == n:
+        values[k] = last_values.detach().to("cpu", torch.float32).numpy().reshape(n)
+    else:
+        values[k] = policy_values(policy, recorder.obs[k])
+    return recorder.rollout(
+        policy.device, values=lambda obs: values,
+        final_values=lambda obs: policy_values(policy, obs),
+    )
+
+
+def tensor_values(policy: ActorCriticPolicy, obs: torch.Tensor) -> torch.Tensor:
+    """``V`` of float observations in observation units, through SB3's preprocessing."""
+    with torch.no_grad():
+        return policy.predict_values(obs.to(policy.device)).reshape(-1).float()
+
+
+def policy_values(policy: ActorCriticPolicy, obs: np.ndarray) -> np.ndarray:
+    """``V`` of a batch of raw observations, converted as SB3 does (``obs_to_tensor``)."""
+    tensor = policy.obs_to_tensor(obs)[0]
+    with torch.no_grad():
+        values = policy.predict_values(tensor)
+    return values.detach().to("cpu", torch.float32).numpy().reshape(-1)
+
+
+def scheduled(
+    schedule: str | float | Callable[[float], float], progress: float, scale: float = 1.0
+) -> float:
+    """A schedule's value at ``progress_remaining``: a callable's, ``"constant"``'s
+    ``scale``, ``"linear"``'s ``scale · progress``, or a number as it is."""
+    if callable(schedule):
+        return float(schedule(progress))
+    if schedule == "constant":
+        return float(scale)
+    if schedule == "linear":
+        return float(scale) * progress
+    return float(schedule)
 
 
 def progress_remaining(algo: BaseAlgorithm) -> float:
