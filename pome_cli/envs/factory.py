@@ -232,7 +232,7 @@ def make_envs(
             vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
             **kwargs,
         )
-    except gym.error.DependencyNotInstalled as exc:
+    except (gym.error.DependencyNotInstalled, ImportError) as exc:
         raise UserError(_missing_dependency(spec.name, exc)) from None
     return EpisodeStatistics(base), spec
 
@@ -263,8 +263,12 @@ def _mujoco_log_to_console_only() -> None:
 
 
 def _missing_dependency(env_id: str, exc: Exception) -> str:
-    """One line for a Gymnasium env whose simulator is not installed."""
-    if is_mujoco(env_id):
+    """One line for a Gymnasium env whose simulator or package is not installed
+    (``DependencyNotInstalled``), or that imports what it needs and fails (``ImportError``: the
+    mujoco-py stubs of the v2/v3 MuJoCo ids, an env that needs JAX)."""
+    import gymnasium as gym
+
+    if is_mujoco(env_id) and isinstance(exc, gym.error.DependencyNotInstalled):
         return (f"{env_id} needs MuJoCo: pip install -e \".[mujoco]\" (in the pome checkout), "
                 "which installs Gymnasium's MuJoCo envs and the simulator")
     first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

@@ -24,7 +24,7 @@ from pome_cli.learning.distributions import (
 )
 from wrappers.tensor_layout import convolution_input
 
-__all__ = ["ActorCritic", "GaussianActor", "build_agent", "layer_init"]
+__all__ = ["ActorCritic", "GaussianActor", "build_agent", "check_spaces", "layer_init"]
 
 
 def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Module:
@@ -201,6 +201,43 @@ def _gaussian_mlp(obs_dim: int, action_dim: int) -> ActorCritic:
                        distribution=DIAGONAL_GAUSSIAN)
 
 
+def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+    """Raises ``ValueError`` (one line naming the space) for a pair of single-env spaces no
+    agent of :func:`build_agent` takes: observations other than a ``Box`` of 1 or 3
+    dimensions (``Tuple``, ``Dict``, ``Discrete``, ...) or frames too small for the CNN,
+    actions other than ``Discrete`` (from 0) or a bounded 1-d ``Box`` (with 1-d
+    observations)."""
+    if isinstance(action_space, spaces.Box):
+        check_box_actions(observation_space, action_space)
+        return
+    if not isinstance(action_space, spaces.Discrete):
+        raise ValueError(
+            f"the learner supports Discrete and 1-d Box action spaces, got {action_space}"
+        )
+    if int(action_space.start) != 0:
+        raise ValueError(
+            f"the learner supports Discrete actions that start at 0, got {action_space}"
+        )
+    if not isinstance(observation_space, spaces.Box):
+        raise ValueError(f"the learner supports Box observations only, got {observation_space}")
+    shape = observation_space.shape
+    if len(shape) not in (1, 3):
+        raise ValueError(
+            "the learner supports Box observations of 1 dimension (vectors) or 3 (frames, "
+            f"grids), got shape {shape}"
+        )
+    if len(shape) == 3 and observation_space.dtype == np.uint8 and min(shape[1:]) < 36:
+        raise ValueError(
+            "the Nature CNN reads uint8 observations as frames (channels, height, width) of "
+            f"at least 36x36, got shape {shape}"
+        )
+    if len(shape) == 3 and observation_space.dtype != np.uint8 and min(shape[:2]) < 3:
+        raise ValueError(
+            "the grid CNN reads observations as grids (height, width, channels) of at least "
+            f"3x3, got shape {shape}"
+        )
+
+
 def check_box_actions(observation_space: spaces.Space, action_space: spaces.Box) -> None:
     """Raises ``ValueError`` (one line) for a ``Box`` action space the learner cannot drive."""
     if len(action_space.shape) != 1:
@@ -225,22 +262,16 @@ def check_box_actions(observation_space: spaces.Space, action_space: spaces.Box)
 def build_agent(observation_space: spaces.Space, action_space: spaces.Space) -> ActorCritic:
     """The network for a pair of single-env spaces: ``Discrete`` actions (a CNN for frames
     and grids, an MLP for vectors), or 1-d bounded ``Box`` actions with vector observations
-    (a Gaussian MLP)."""
+    (a Gaussian MLP); ``ValueError`` for other spaces (:func:`check_spaces`)."""
+    check_spaces(observation_space, action_space)
+    assert isinstance(observation_space, spaces.Box)
     if isinstance(action_space, spaces.Box):
-        check_box_actions(observation_space, action_space)
         return _gaussian_mlp(observation_space.shape[0], action_space.shape[0])
-    if not isinstance(action_space, spaces.Discrete):
-        raise ValueError(
-            f"the learner supports Discrete and 1-d Box action spaces, got {action_space}"
-        )
-    if not isinstance(observation_space, spaces.Box):
-        raise ValueError(f"the learner supports Box observations only, got {observation_space}")
+    assert isinstance(action_space, spaces.Discrete)
     shape = observation_space.shape
     n = int(action_space.n)
     if len(shape) == 3 and observation_space.dtype == np.uint8:
         return _nature_cnn(shape, n)
     if len(shape) == 3:
         return _minatar_cnn(shape, n)
-    if len(shape) == 1:
-        return _mlp(shape[0], n)
-    raise ValueError(f"no network for observations of shape {shape}")
+    return _mlp(shape[0], n)

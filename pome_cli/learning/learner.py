@@ -17,15 +17,13 @@ Each iteration of :meth:`PPOTrainer.train` is the paper's Algorithm 1:
 ``model_fit`` (:func:`~pome_cli.runs.runtime.resolve_model_fit`) ``background`` or
 ``process``: the wrapper fits its model on a thread or in a process of its own from the end of
 step 2 on, beside the update and the next rollout, and joins it where the next rollout's
-bonuses need the model. An iteration's
-metrics row (which holds the fit's loss) is then written once the fit is joined, at the end of
-the next rollout; on a checkpoint's iteration, the last one and a stop, the fit is joined
-after the update and the row written at once, so that a checkpoint never runs ahead of
-``metrics.csv``. The numbers are the inline path's.
+bonuses need the model; the iteration's metrics row waits for it
+(:class:`~pome_cli.learning.metrics_row.HeldRow`). The numbers are the inline path's.
 
-Building a :class:`PPOTrainer` changes no process-wide setting: the entry points set threads
-and signal handlers through :mod:`pome_cli.runs.runtime`; every seed comes from
-:class:`pome_cli.runs.seeds.SeedPlan`.
+Building a :class:`PPOTrainer` refuses spaces no agent takes (:class:`UserError`, one line)
+before anything is built over the envs, closes the envs if it fails, and changes no
+process-wide setting: the entry points set threads and signal handlers through
+:mod:`pome_cli.runs.runtime`; every seed comes from :class:`pome_cli.runs.seeds.SeedPlan`.
 
 Host synchronisation: an env step waits for the device once, for the download of its actions
 (and values, in the same wait: :class:`~pome_cli.learning.transfer.StepTransfer`); the update
@@ -39,21 +37,22 @@ training loss, with ``default``).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from gymnasium.vector import VectorEnv
 
 from pome_cli.envs.factory import make_envs
 from pome_cli.envs.stack import EnvStack
 from pome_cli.learning import checkpointing, schedules
-from pome_cli.learning.agents import ActorCritic, build_agent
+from pome_cli.learning.agents import ActorCritic, build_agent, check_spaces
 from pome_cli.learning.checkpointing import TrainResult
 from pome_cli.learning.episodes import EpisodeStats
 from pome_cli.learning.host_policy import HostGaussianPolicy
+from pome_cli.learning.metrics_row import HeldRow, iteration_metrics
 from pome_cli.learning.ppo_update import PPOUpdate, autocast, mark_cudagraph_step
 from pome_cli.learning.rollout import HostViews, RolloutBuffers
 from pome_cli.learning.timing import PhaseTimer, StepRate
@@ -72,7 +71,6 @@ from pome_cli.runs.runtime import (
     resolve_precision,
 )
 from pome_cli.runs.seeds import SeedPlan
-from wrappers import PomeResult
 
 __all__ = ["PPOTrainer", "TrainResult"]
 
@@ -88,21 +86,33 @@ class PPOTrainer:
         self.autocast_dtype = torch.bfloat16 if self.precision == "bf16" else None
         self.seeds = SeedPlan(cfg.seed)
         raw_envs, self.spec = make_envs(cfg.env)
+        self.obs_space = raw_envs.single_observation_space
+        """One env's observations as the raw envs give them (the rollout buffer's dtype)."""
+        self.action_space = raw_envs.single_action_space
+        try:
+            self._build(cfg, raw_envs)
+        except BaseException:
+            stack = getattr(self, "envs", None)  # it closes the raw envs beneath it
+            (raw_envs if stack is None else stack).close()
+            raise
+
+    def _build(self, cfg: Config, raw_envs: VectorEnv) -> None:
+        """Everything over the raw envs; :class:`UserError` first for spaces the agent, the
+        normalisation or the wrapper's default model cannot handle."""
+        try:
+            check_spaces(self.obs_space, self.action_space)
+        except ValueError as exc:
+            raise UserError(f"{self.spec.display}: {exc}") from None
+        frames = len(self.obs_space.shape) == 3
         self.notices: list[str] = []
         """One-line notices for the user (a setting that does not apply here)."""
         self.model_fit = "inline"
         if cfg.pome.target != "model_free":  # else there is no model to fit
             self.model_fit, notice = resolve_model_fit(
                 cfg.model_fit, self.device, threads=torch.get_num_threads(),
-                cores=cpu_cores(), conv_model=len(raw_envs.single_observation_space.shape) == 3,
+                cores=cpu_cores(), conv_model=frames,
             )
             self.notices += [] if notice is None else [notice]
-        self.obs_space = raw_envs.single_observation_space
-        """One env's observations as the raw envs give them (the rollout buffer's dtype)."""
-        self.action_space = raw_envs.single_action_space
-        frames = len(self.obs_space.shape) == 3
-        # The agent, the normalisation and the wrapper's default model refuse spaces they
-        # cannot handle.
         try:
             # The initial weights come from torch's CPU generator, seeded and then restored.
             with torch.random.fork_rng(devices=[]):
@@ -119,7 +129,6 @@ class PPOTrainer:
                 model_fit=self.model_fit,
             )
         except ValueError as exc:
-            raw_envs.close()
             raise UserError(f"{self.spec.display}: {exc}") from None
         self.action_generator = torch.Generator(device=self.device)
         self.action_generator.manual_seed(self.seeds.action_generator_seed)
@@ -250,8 +259,7 @@ class PPOTrainer:
             if on_iteration is not None:
                 on_iteration(metrics)
 
-        pending: tuple[IterationMetrics, dict[str, Any]] | None = None
-        """The last iteration's row and its rollout's info while its model fit runs."""
+        held = HeldRow(self.envs.pome, self.model_fit, log)
         for iteration in range(self.iteration + 1, last_iteration + 1):
             rng_at_start = checkpointing.rng_state(self)
             self._apply_schedules(iteration)
@@ -260,12 +268,9 @@ class PPOTrainer:
             with timer.phase("rollout"):
                 collected = self._collect_rollout(next_obs, buffers, episodes, timer, stop)
             if collected is None:  # stopped during the rollout: it is dropped
-                if pending is not None:
-                    log(self._with_model_fit(*pending, join=True))
+                held.flush(join=True)
                 return checkpointing.interrupt(self, layout, rng_at_start)
-            if pending is not None:  # the rollout's end joined that fit
-                log(self._with_model_fit(*pending, join=False))
-                pending = None
+            held.flush(join=False)  # the rollout's end joined that fit
             next_obs, last_info = collected
             next_obs = self.envs.end_rollout(next_obs)
             self.global_step += self.cfg.batch_size
@@ -274,31 +279,26 @@ class PPOTrainer:
                 clip_coef = schedules.clip_coef(self.cfg, iteration)
                 losses = self.ppo_update(buffers, pome_info, clip_coef)
             self.iteration = iteration
-            metrics = self._metrics(pome_info, losses, episodes, timer, step_rate)
-            if self.model_fit != "inline" and not (
+            held.hold(iteration_metrics(
+                self.cfg, global_step=self.global_step, iteration=iteration, pome_info=pome_info,
+                losses=losses, episodes=episodes, timer=timer, step_rate=step_rate,
+                fit_wait_s=self.envs.pome.last_fit_wait_s), pome_info)
+            if self.model_fit == "inline" or (
                 stop or iteration == last_iteration or checkpointing.saves_now(self)
             ):
-                pending = (metrics, pome_info)
-            else:
-                log(self._with_model_fit(metrics, pome_info, join=True))
+                held.flush(join=True)  # a checkpoint never runs ahead of metrics.csv
             checkpointing.save_on_cadence(self, layout)
             if stop:
-                if pending is not None:  # the stop came after the row was held back
-                    log(self._with_model_fit(*pending, join=True))
+                held.flush(join=True)  # the stop came after the row was held back
                 return checkpointing.interrupt(self, layout, None)
         return checkpointing.finish(self, layout)
 
     # ------------------------------------------------------------------------ rollout
     def _new_buffers(self) -> RolloutBuffers:
         return RolloutBuffers.zeros(
-            self.cfg.ppo.num_steps,
-            self.cfg.env.num_envs,
-            self.obs_space,
-            self.policy_size,
-            self.device,
-            obs_memory_format=self.obs_memory_format,
-            action_shape=self.action_shape,
-            action_dtype=self.action_dtype,
+            self.cfg.ppo.num_steps, self.cfg.env.num_envs, self.obs_space, self.policy_size,
+            self.device, obs_memory_format=self.obs_memory_format,
+            action_shape=self.action_shape, action_dtype=self.action_dtype,
         )
 
     @property
@@ -393,56 +393,6 @@ class PPOTrainer:
         host.logprobs[step] = logprobs
         host.policy_params[step] = params
         return actions, values
-
-    # ------------------------------------------------------------------------ metrics
-    def _with_model_fit(
-        self, metrics: IterationMetrics, pome_info: dict[str, Any], *, join: bool
-    ) -> IterationMetrics:
-        """``metrics`` with its rollout's model-fit loss and seconds, as the wrapper wrote
-        them into ``pome_info`` (``join``: after joining the fit in flight, that rollout's)."""
-        if self.model_fit == "inline":
-            return metrics
-        if join:
-            self.envs.pome.wait_model_fit()
-        return dataclasses.replace(
-            metrics,
-            model_train_loss=float(pome_info["model_train_loss"]),
-            model_train_s=float(pome_info["model_train_time_s"]),
-        )
-
-    def _metrics(
-        self,
-        pome_info: dict[str, Any],
-        losses: dict[str, float],
-        episodes: EpisodeStats,
-        timer: PhaseTimer,
-        step_rate: StepRate,
-    ) -> IterationMetrics:
-        """The record of the iteration just completed (``pome_info``: the wrapper's results
-        for its rollout)."""
-        diagnostics = PomeResult.diagnostics_of(pome_info)
-        if self.cfg.pome.target != "pome":
-            diagnostics["alpha"] = float("nan")
-        return IterationMetrics(
-            global_step=self.global_step,
-            iteration=self.iteration,
-            sps=step_rate.per_second(self.global_step),
-            learning_rate=schedules.learning_rate(self.cfg, self.iteration),
-            clip_coef=schedules.clip_coef(self.cfg, self.iteration),
-            episodic_return=episodes.mean_score,
-            episodic_length=episodes.mean_length,
-            forced_share=float(np.mean(pome_info["forced"])),
-            **losses,
-            **diagnostics,
-            rollout_s=timer.seconds("rollout"),
-            env_s=timer.seconds("env"),
-            policy_s=timer.seconds("policy"),
-            advantages_s=pome_info["advantage_time_s"],
-            model_train_s=pome_info["model_train_time_s"],
-            update_s=timer.seconds("update"),
-            model_fit_wait_s=self.envs.pome.last_fit_wait_s,
-            recent_score=episodes.recent_mean_score,
-        )
 
     def close(self) -> None:
         self.envs.close()

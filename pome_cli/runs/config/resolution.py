@@ -14,6 +14,7 @@ plain containers (:func:`from_dict`), and a source's resolution as canonical JSO
 from __future__ import annotations
 
 import json
+import warnings
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
@@ -29,6 +30,8 @@ from pome_cli.runs.config.sources import (
     family_presets,
     is_config_file,
     load_source_chain,
+    preset_names,
+    source_family,
 )
 from pome_cli.runs.env_ids import ENV_FAMILIES, env_family
 from pome_cli.runs.errors import UserError
@@ -93,6 +96,11 @@ def family_problem(cfg: Config, source: str, shipped: tuple[str, ...]) -> str | 
     presets and bases of its chain), is for another env family than its ``env.id``, in one
     line naming both families, the presets that fit the env and the override; ``None`` when
     the families agree, the source or the env has none, or ``allow_family_mismatch`` is set.
+
+    The presets that fit are those of the env's family whose actions are of the env's kind
+    (``Discrete``, ``Box``); where none is (the CartPole presets, made for ``Discrete``
+    actions, on Pendulum-v1's ``Box`` ones), those of other families whose actions are, with
+    the override that runs one of them there.
     """
     family = chain_family(shipped)
     if family is None or cfg.allow_family_mismatch:
@@ -102,10 +110,60 @@ def family_problem(cfg: Config, source: str, shipped: tuple[str, ...]) -> str | 
         return None
     what = (f"config file {source} (built on {shipped[0]})" if is_config_file(source)
             else f"preset '{source}'")
-    fits = ", ".join(family_presets(env)) or "none"
-    return (f"{what} is for {ENV_FAMILIES[family][1]}, but {cfg.env.id} is "
-            f"{ENV_FAMILIES[env][0]}; presets for {ENV_FAMILIES[env][1]}: {fits}; "
-            "to run it anyway, set allow_family_mismatch=true")
+    head = f"{what} is for {ENV_FAMILIES[family][1]}, but {cfg.env.id} is {ENV_FAMILIES[env][0]}"
+    anyway = "to run it anyway, set allow_family_mismatch=true"
+    own = family_presets(env)
+    wanted = _action_kind(cfg.env.id, env)
+    kinds = {name: _preset_action_kind(name) for name in own}
+    fits = [name for name in own if wanted is None or kinds[name] == wanted]
+    if fits or not own:
+        return f"{head}; presets for {ENV_FAMILIES[env][1]}: {', '.join(fits) or 'none'}; {anyway}"
+    made_for = " or ".join(sorted({str(kind) for kind in kinds.values()}))
+    others: dict[str, list[str]] = {}
+    for name in preset_names():
+        other = source_family(name)
+        if other is not None and other != env and _preset_action_kind(name) == wanted:
+            others.setdefault(other, []).append(name)
+    listed = ", ".join(f"{', '.join(names)} ({ENV_FAMILIES[other][1]})"
+                       for other, names in others.items()) or "none"
+    tail = anyway if family in others else (
+        f"to run one of them on {cfg.env.id}, set allow_family_mismatch=true")
+    return (f"{head} with {wanted} actions; the presets for {ENV_FAMILIES[env][1]} "
+            f"({', '.join(own)}) are made for {made_for} actions; presets for {wanted} "
+            f"actions: {listed}; {tail}")
+
+
+_FAMILY_ACTIONS = {"atari": "Discrete", "minatar": "Discrete", "mujoco": "Box"}
+"""The kind of action space of every env of a family that has one kind (classic control has
+``Discrete`` and ``Box`` envs)."""
+
+
+def _action_kind(env_id: str, family: str | None) -> str | None:
+    """The class name of ``env_id``'s action space (``Discrete``, ``Box``, ...): its family's
+    (:data:`_FAMILY_ACTIONS`), else that of one env built to read it and closed; ``None`` when
+    it cannot be built (the run itself then says why)."""
+    if family in _FAMILY_ACTIONS:
+        return _FAMILY_ACTIONS[family]
+    import gymnasium as gym
+
+    try:
+        with warnings.catch_warnings():  # an out-of-date id's deprecation: the run warns
+            warnings.simplefilter("ignore")
+            env = gym.make(env_id)
+    except Exception:
+        return None
+    try:
+        return type(env.action_space).__name__
+    finally:
+        env.close()
+
+
+def _preset_action_kind(name: str) -> str | None:
+    """The kind of action space of the env a shipped preset is made for (its own ``env.id``)."""
+    family = source_family(name)
+    if family in _FAMILY_ACTIONS:
+        return _FAMILY_ACTIONS[family]
+    return _action_kind(resolve(name).env.id, family)
 
 
 def _nest(flat: dict[str, Any]) -> dict[str, Any]:
