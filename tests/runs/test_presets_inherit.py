@@ -68,7 +68,7 @@ def test_a_few_key_fields_of_the_paper_presets() -> None:
         "atari-nondecay": ("pome", 0.1, "constant"),
         "atari-model-based": ("model_based", 0.1, "constant"),
         "cartpole-ppo": ("model_free", 0.1, "constant"),
-        "cartpole-pome": ("pome", 0.1, "constant"),
+        "cartpole-pome": ("pome", 0.1, "linear"),
         "minatar-ppo": ("model_free", 0.1, "constant"),
         "minatar-pome": ("pome", 0.1, "constant"),
         "minatar-decay": ("pome", 0.1, "linear"),

@@ -1,5 +1,5 @@
-description: POME on CartPole-v1, constant α = 0.1 (CPU-scale check)
-seed: 1
+description: POME on CartPole-v1, α 0.1 → 0 linearly (CPU-scale check)
+seed: 5
 device: auto
 torch_threads: 1
 track: false
@@ -10,6 +10,8 @@ precision: fp32
 channels_last: true
 compile: none
 host_rollout: true
+model_fit: auto
+allow_family_mismatch: false
 env:
   id: CartPole-v1
   num_envs: 4
@@ -41,6 +43,7 @@ ppo:
   clip_coef: 0.2
   clip_schedule: constant
   clip_vloss: false
+  half_value_loss: false
   ent_coef: 0.01
   vf_coef: 0.5
   kl_coef: 0.0
@@ -59,4 +62,5 @@ pome:
   model_max_grad_norm: 0.5
   frame_prediction: newest
   model_objective: paper
+  critic_target: paper
 # derived: batch_size=512 minibatch_size=128 num_iterations=390 planned_timesteps=199680
