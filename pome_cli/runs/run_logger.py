@@ -5,6 +5,10 @@
 * ``episodes.csv``: ``global_step,score,length``, one row per finished game (raw score).
 * ``tensorboard/``: the same metrics as TensorBoard scalars.
 * W&B (``--track``): offline when there are no credentials; it never blocks the run.
+
+A write that fails (a full disk) raises its :class:`OSError` from the call that meets it, and
+:meth:`RunLogger.close` still closes every writer; :func:`writer_thread_errors` keeps such a
+failure on TensorBoard's writer thread from being printed as that thread's traceback.
 """
 
 from __future__ import annotations
@@ -15,8 +19,9 @@ import math
 import netrc
 import os
 import sys
+import threading
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -75,17 +80,26 @@ class RunLogger:
         if resume_step is not None:
             _keep_rows_until(self.metrics_path, METRIC_COLUMNS, resume_step)
             _keep_rows_until(self.episodes_path, EPISODE_COLUMNS, resume_step)
+        self._tb: Any = None
+        self._wandb: Any = None
         self._metrics = self._open(self.metrics_path, METRIC_COLUMNS)
-        self._episodes = self._open(self.episodes_path, EPISODE_COLUMNS)
-        self._tb = None
-        if tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
+        try:
+            self._episodes = self._open(self.episodes_path, EPISODE_COLUMNS)
+        except BaseException:
+            self._metrics.close()
+            raise
+        try:
+            if tensorboard:
+                from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(self.run_dir / "tensorboard"))
-        self._wandb = (
-            self._start_wandb(config, run_name, resuming=resume_step is not None) if track
-            else None
-        )
+                self._tb = SummaryWriter(str(self.run_dir / "tensorboard"))
+            if track:
+                self._wandb = self._start_wandb(config, run_name,
+                                                resuming=resume_step is not None)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                self.close()
+            raise
 
     def recent_scores(self, window: int = 100) -> list[float]:
         """The raw scores of the last ``window`` games already in ``episodes.csv`` (after a
@@ -167,9 +181,41 @@ class RunLogger:
             self._wandb.log({**scalars, "global_step": step}, step=step)
 
     def close(self) -> None:
-        for f in (self._metrics, self._episodes):
-            f.close()
+        """Closes every writer, even where one fails; then raises the first failure."""
+        closers = [self._metrics.close, self._episodes.close]
         if self._tb is not None:
-            self._tb.close()
+            closers.append(self._tb.close)
         if self._wandb is not None:
-            self._wandb.finish()
+            closers.append(self._wandb.finish)
+        failure: BaseException | None = None
+        for close in closers:
+            try:
+                close()
+            except Exception as exc:  # a full disk fails the flush of each
+                failure = failure or exc
+        if failure is not None:
+            raise failure
+
+
+@contextlib.contextmanager
+def writer_thread_errors() -> Iterator[list[OSError]]:
+    """For the ``with`` block, an :class:`OSError` that ends TensorBoard's writer thread (a
+    full disk, a directory made read-only) goes into the list it gives instead of being
+    printed as that thread's traceback: the run reports it in one line (its main thread meets
+    the same error at its next TensorBoard write). Any other thread's exception goes to the
+    hook there was before, which is put back after the block."""
+    previous = threading.excepthook
+    caught: list[OSError] = []
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        thread_module = type(args.thread).__module__ if args.thread is not None else ""
+        if isinstance(args.exc_value, OSError) and thread_module.startswith("tensorboard."):
+            caught.append(args.exc_value)
+            return
+        previous(args)
+
+    threading.excepthook = hook
+    try:
+        yield caught
+    finally:
+        threading.excepthook = previous

@@ -70,11 +70,27 @@ ERRORS = {
     "derived nested": ("ppo:\n  minibatch_size: 4\n",
                        "bad.yaml:2: 'ppo.minibatch_size' is derived"),
     "missing base file": ("seed: 2\nbase: nope.yaml\n", "bad.yaml:2: base file"),
-    "missing base preset": ("base: cartpol-pome\n",
-                            "bad.yaml:1: base: unknown preset 'cartpol-pome' (did you mean"),
+    "missing base preset": (
+        "base: cartpol-pome\n",
+        "bad.yaml:1: base: unknown preset or base 'cartpol-pome' (did you mean",
+    ),
     "cycle": ("base: other.yaml\n", "other.yaml:1: base cycle: bad.yaml -> other.yaml -> bad.yaml"),
     "not a mapping": ("- 1\n- 2\n", "bad.yaml:1: a config file must be a mapping"),
 }
+
+
+def test_an_unknown_base_lists_presets_and_bases_apart(tmp_path: Path) -> None:
+    """What a config file's ``base:`` may name: the presets, the bases they build on (apart,
+    as bases), or a file beside it."""
+    file = write(tmp_path / "bad.yaml", "base: nonsense\n")
+    code, _, err = pome_in_process("run", "--config", str(file), "--dry-run")
+    assert code == 2 and err.count("\n") == 1, err
+    presets = err.split("; presets: ", 1)[1].split(";", 1)[0].split(", ")
+    bases = err.split("; bases (what the presets build on): ", 1)[1].split(";", 1)[0].split(", ")
+    assert presets == config_mod.preset_names()
+    assert not any(name.startswith("_") for name in presets)
+    assert bases == config_mod.base_names() and "_atari" in bases
+    assert err.rstrip().endswith("; or a .yaml file beside it")
 
 
 @pytest.mark.parametrize("case", list(ERRORS))

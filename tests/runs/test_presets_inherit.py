@@ -139,8 +139,10 @@ PRESET_ERRORS = {
     "cycle": ({"a": "base: b\ndescription: a\n", "b": "base: _c\n", "_c": "\nbase: b\n"},
               "presets/_c.yaml:2: base cycle: a -> b -> _c -> b"),
     "self": ({"a": "description: a\nbase: a\n"}, "presets/a.yaml:2: base cycle: a -> a"),
-    "missing base": ({"a": "base: _atarri\n", "_atari": "seed: 2\n"},
-                     "presets/a.yaml:1: base: unknown preset '_atarri' (did you mean '_atari'"),
+    "missing base": (
+        {"a": "base: _atarri\n", "_atari": "seed: 2\n"},
+        "presets/a.yaml:1: base: unknown preset or base '_atarri' (did you mean '_atari'",
+    ),
     "base is a file": ({"a": "base: other.yaml\n"},
                        "presets/a.yaml:1: a preset's base must be a preset or a base, not a file"),
     "unknown key": ({"a": "base: _b\n", "_b": "ppo:\n  num_step: 3\n"},

@@ -268,10 +268,15 @@ def _load_base(
     if not isinstance(base, str) or not base.strip():
         raise UserError(f"{where}: base must be a preset name or a .yaml path, got {base!r}")
     if not is_config_file(base):
-        try:
-            below = _preset_source(base, preset_names() + base_names())
-        except UserError as exc:
-            raise UserError(f"{where}: base: {exc}") from None
+        presets, bases = preset_names(), base_names()
+        if base not in presets + bases:
+            files = "" if source.directory is None else "; or a .yaml file beside it"
+            raise UserError(
+                f"{where}: base: unknown preset or base '{base}'"
+                f"{did_you_mean(base, presets + bases)}; presets: {', '.join(presets)}; "
+                f"bases (what the presets build on): {', '.join(bases)}{files}"
+            )
+        below = _preset_source(base, presets + bases)
     elif source.directory is None:
         raise UserError(f"{where}: a preset's base must be a preset or a base, not a file ({base})")
     else:
