@@ -88,7 +88,8 @@ class BonusTrainer:
         loss: :class:`RNDLoss` or :class:`ICMLoss`; its ``networks`` are trained.
         generator: shuffles the minibatches and draws RND's update mask (CPU).
         lr: the learning rate (a learner may anneal :attr:`lr`).
-        epochs, minibatches: passes over each rollout and minibatches per pass.
+        epochs: passes over each rollout (0: no update).
+        minibatches: minibatches per pass.
         max_grad_norm: clip the networks' gradient norm to this, or ``None``.
     """
 

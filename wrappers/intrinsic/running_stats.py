@@ -79,13 +79,23 @@ class DiscountedReturnFilter:
         self.gamma = gamma
         self.returns = torch.zeros(num_envs, dtype=torch.float64)
 
-    def update(self, rewards: torch.Tensor) -> torch.Tensor:
-        """Runs the sum over ``rewards`` ``(num_steps, num_envs)``; returns every ``G_t``."""
+    def update(self, rewards: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """Runs the sum over ``rewards`` ``(num_steps, num_envs)``; returns every ``G_t``.
+
+        Where ``valid`` (``(num_steps, num_envs)`` bool) is ``False`` the step is no
+        transition of the agent's: the env's sum passes over it unchanged.
+        """
         rewards = rewards.detach().to(device="cpu", dtype=torch.float64)
+        if rewards.dim() != 2 or rewards.shape[1] != self.returns.shape[0]:
+            raise ValueError(
+                f"a DiscountedReturnFilter of {self.returns.shape[0]} envs takes rewards "
+                f"(num_steps, {self.returns.shape[0]}), got shape {tuple(rewards.shape)}")
+        keep = None if valid is None else valid.detach().to("cpu", torch.bool)
         out = torch.empty_like(rewards)
         g = self.returns
         for t in range(rewards.shape[0]):
-            g = self.gamma * g + rewards[t]
+            step = self.gamma * g + rewards[t]
+            g = step if keep is None else torch.where(keep[t], step, g)
             out[t] = g
         self.returns = g
         return out
@@ -103,15 +113,22 @@ class DiscountedReturnFilter:
 
 
 def normalize_intrinsic_rewards(
-    rewards: torch.Tensor, returns_filter: DiscountedReturnFilter, returns_rms: RunningMeanStd
+    rewards: torch.Tensor,
+    returns_filter: DiscountedReturnFilter,
+    returns_rms: RunningMeanStd,
+    valid: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """``r^int_t / √Var[G]``: runs ``returns_filter`` over the rollout's ``rewards``, merges
-    every ``G_t`` of it (``num_steps · num_envs`` samples) into ``returns_rms``, then divides.
+    every ``G_t`` of it (``num_steps · num_envs`` samples; with ``valid``, those of the valid
+    steps only) into ``returns_rms``, then divides.
 
     The statistics are updated before they are used, as CleanRL does, so a rollout's bonus is
     scaled by a spread that includes it.
     """
-    discounted = returns_filter.update(rewards)
-    returns_rms.update_from_moments(
-        discounted.mean(), discounted.var(unbiased=False), discounted.numel())
+    discounted = returns_filter.update(rewards, valid)
+    if valid is not None:
+        discounted = discounted[valid.detach().to("cpu", torch.bool)]
+    if discounted.numel() > 0:
+        returns_rms.update_from_moments(
+            discounted.mean(), discounted.var(unbiased=False), discounted.numel())
     return rewards / returns_rms.var.sqrt().to(device=rewards.device, dtype=rewards.dtype)
