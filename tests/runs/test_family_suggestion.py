@@ -72,8 +72,7 @@ def test_the_named_override_runs_a_mujoco_preset_there() -> None:
 def test_reading_an_out_of_date_ids_actions_prints_nothing_more(pome: Any) -> None:
     """The refusal builds one env to read its actions: Gymnasium's warning for an out-of-date
     id (CartPole-v0) is not printed beside the one line (a subprocess: pytest would catch it)."""
-    proc = pome("run", "--preset", "mujoco-ppo", "--env", "CartPole-v0", "--dry-run",
-                timeout=60)
+    proc = pome("run", "--preset", "mujoco-ppo", "--env", "CartPole-v0", "--dry-run")
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "error: preset 'mujoco-ppo' is for MuJoCo envs, but CartPole-v0 is a classic-control "
