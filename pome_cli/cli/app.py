@@ -248,7 +248,13 @@ def config_diff(
 @app.command()
 def envs() -> None:
     """List the supported environments."""
-    from pome_cli.envs.factory import GYM_EXAMPLES, MINATAR_GAMES, paper_games
+    from pome_cli.envs.factory import (
+        GYM_EXAMPLES,
+        MINATAR_GAMES,
+        MINIGRID_EXAMPLES,
+        MINIGRID_INSTALL,
+        paper_games,
+    )
 
     games = paper_games()
     typer.echo(f"Atari, the paper's {len(games)} games (ale-py AtariVectorEnv; ROM ids work too):")
@@ -257,6 +263,9 @@ def envs() -> None:
     typer.echo("MinAtar (pip install -e \".[minatar]\"):")
     for game in MINATAR_GAMES:
         typer.echo(f"  MinAtar/{game}-v1")
+    typer.echo(f"MiniGrid, every MiniGrid-* id ({MINIGRID_INSTALL}), e.g.:")
+    for name in MINIGRID_EXAMPLES:
+        typer.echo(f"  {name}")
     typer.echo("Gymnasium, with Discrete actions and Box observations, e.g.:")
     for name in GYM_EXAMPLES:
         typer.echo(f"  {name}")

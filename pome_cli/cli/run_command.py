@@ -296,6 +296,7 @@ def _train_reporting(
             run_name=run_name,
             track=cfg.track,
             resume_step=resume_step,
+            success_column=trainer.spec.family == "minigrid",
         )
     except BaseException as exc:
         trainer.close()

@@ -3,10 +3,12 @@
 * :class:`AtariLearningSignals`: over ale-py's ``AtariVectorEnv`` (SAME_STEP, unclipped
   rewards, no life-loss signals), adds the ppo2 protocol's learning signals, a lost life as a
   terminal and sign-clipped rewards, while recording each game's raw score over all its lives.
-* :class:`EpisodeStatistics`: episode returns and lengths of a SAME_STEP env.
+* :class:`EpisodeStatistics`: episode returns and lengths of a SAME_STEP env (and, with
+  ``record_success``, whether each succeeded: MiniGrid's episodes).
 
 Both report finished episodes as ``info["episode"] = {"r": returns, "l": lengths}`` with the
-``info["_episode"]`` mask, the layout of Gymnasium's ``RecordEpisodeStatistics``. Under
+``info["_episode"]`` mask, the layout of Gymnasium's ``RecordEpisodeStatistics``;
+:class:`EpisodeStatistics` with ``record_success`` adds ``info["episode"]["s"]``. Under
 SAME_STEP autoreset every ``step()`` is one transition, so an episode's length is the number
 of steps up to and including the one that ended it.
 """
@@ -71,12 +73,18 @@ class _EpisodeCounter:
 
 
 class EpisodeStatistics(VectorWrapper):
-    """Records the return and length of every finished episode of a SAME_STEP env."""
+    """Records the return and length of every finished episode of a SAME_STEP env.
 
-    def __init__(self, env: VectorEnv) -> None:
+    ``record_success``: also whether each succeeded, ``info["episode"]["s"]`` (bool): it
+    terminated (not truncated alone) with a positive reward on its last step, MiniGrid's
+    success (its only reward, ``1 − 0.9·steps/max_steps``, comes when the goal is reached).
+    """
+
+    def __init__(self, env: VectorEnv, *, record_success: bool = False) -> None:
         super().__init__(env)
         _require_same_step(env, "EpisodeStatistics")
         self._counter = _EpisodeCounter(self.num_envs)
+        self.record_success = record_success
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         self._counter.reset()
@@ -87,7 +95,10 @@ class EpisodeStatistics(VectorWrapper):
         if "episode" in info:
             raise ValueError("info key 'episode' is already used by the wrapped env")
         info = dict(info)
-        self._counter.add(np.asarray(rewards, np.float64), terminated | truncated, info)
+        ended = terminated | truncated
+        self._counter.add(np.asarray(rewards, np.float64), ended, info)
+        if self.record_success and ended.any():
+            info["episode"]["s"] = np.asarray(terminated, bool) & (np.asarray(rewards) > 0)
         return obs, rewards, terminated, truncated, info
 
 

@@ -12,6 +12,12 @@
   those Atari spellings name a game: a Gymnasium id of another env is that env
   (``Blackjack-v1`` is Gymnasium's card game, not the ``blackjack`` ROM).
 * MinAtar ids (``MinAtar/Breakout-v1``) need the ``minatar`` extra.
+* MiniGrid ids (``MiniGrid-DoorKey-5x5-v0``, and minigrid's ``BabyAI-*`` ids) need the
+  ``minigrid`` extra: each sub-env is wrapped in minigrid's ``ImgObsWrapper`` (the 7×7×3
+  egocentric view of object, colour and state indices, uint8) before ``gymnasium.make_vec``
+  vectorises them with SAME_STEP autoreset; a time-out (``max_steps``) is a truncation, and
+  each finished episode's success (it terminated with a positive reward) is in its
+  statistics.
 * Any other Gymnasium id goes through ``gymnasium.make_vec`` with SAME_STEP autoreset.
 
 Every accepted spelling of a game has one canonical id (:func:`canonical_env_id`): the paper's
@@ -24,6 +30,7 @@ suggestions are in that form, one per game. Naming a game needs neither gymnasiu
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -36,6 +43,7 @@ from pome_cli.runs.env_ids import (
     display_minatar,
     entry_point_family,
     is_minatar,
+    is_minigrid,
     minatar_id,
     paper_games,
     rom_ids,
@@ -51,6 +59,8 @@ if TYPE_CHECKING:
 __all__ = [
     "GYM_EXAMPLES",
     "MINATAR_GAMES",
+    "MINIGRID_EXAMPLES",
+    "MINIGRID_INSTALL",
     "EnvSpec",
     "canonical_env_id",
     "make_envs",
@@ -61,6 +71,17 @@ __all__ = [
 GYM_EXAMPLES = ("CartPole-v1", "Acrobot-v1", "MountainCar-v0")
 """Gymnasium ids that ``pome envs`` lists as examples (any Discrete-action Box-obs id works)."""
 
+MINIGRID_EXAMPLES = (
+    "MiniGrid-DoorKey-5x5-v0",
+    "MiniGrid-DoorKey-8x8-v0",
+    "MiniGrid-KeyCorridorS3R1-v0",
+    "MiniGrid-FourRooms-v0",
+    "MiniGrid-MultiRoom-N4-S5-v0",
+)
+"""MiniGrid ids that ``pome envs`` lists as examples (every ``MiniGrid-*`` id works)."""
+
+MINIGRID_INSTALL = 'pip install -e ".[minigrid]"'
+"""How to install the MiniGrid family (in the pome checkout)."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +89,7 @@ class EnvSpec:
     """A resolved environment name."""
 
     family: str
-    """'atari', 'minatar' or 'gym'."""
+    """'atari', 'minatar', 'minigrid' or 'gym'."""
     name: str
     """The ROM id (atari) or the Gymnasium id."""
     display: str
@@ -93,7 +114,26 @@ def _ensure_minatar() -> None:
         minatar_gym.register_envs()
 
 
+def _ensure_minigrid(name: str) -> None:
+    """Imports minigrid, which registers its envs; :class:`UserError` naming the extra where it
+    is not installed."""
+    try:
+        import minigrid  # noqa: F401  (importing it registers the MiniGrid-* ids)
+    except ImportError:
+        raise UserError(f"{name} needs MiniGrid, which is not installed: {MINIGRID_INSTALL} "
+                        "(in the pome checkout)") from None
 
+
+def _minigrid_ids(registered: list[str]) -> list[str]:
+    return [k for k in registered if is_minigrid(k)]
+
+
+def _is_minigrid_entry(name: str) -> bool:
+    """Whether a registered id is one of minigrid's (its ``BabyAI-*`` ids too)."""
+    import gymnasium as gym
+
+    spec = gym.registry.get(name)
+    return spec is not None and entry_point_family(spec.entry_point) == "minigrid"
 
 
 def resolve_env(name: str) -> EnvSpec:
@@ -107,15 +147,31 @@ def resolve_env(name: str) -> EnvSpec:
             return EnvSpec("minatar", minatar, display_minatar(minatar))
         choices = [f"MinAtar/{g}-v1" for g in MINATAR_GAMES]
         raise UserError(f"unknown MinAtar game '{name}'{_suggest(name, choices)}")
+    if is_minigrid(name):
+        _ensure_minigrid(name)
+        if name in gym.registry:
+            return EnvSpec("minigrid", name, name)
+        choices = _minigrid_ids(list(gym.registry))
+        raise UserError(f"unknown MiniGrid env '{name}'{_suggest(name, choices)}; "
+                        "see 'pome envs' for examples")
     rom = atari_rom_id(name)
     if rom is not None:
         return EnvSpec("atari", rom, display_atari(rom))
     if name in gym.registry:
+        if _is_minigrid_entry(name):
+            return EnvSpec("minigrid", name, name.replace("/", "-"))
         return EnvSpec("gym", name, name.replace("/", "-"))
+    _import_minigrid_quietly()
     raise UserError(
         f"unknown environment '{name}'{_suggest(name, _known_ids(list(gym.registry)))}; "
         "see 'pome envs' for the supported names"
     )
+
+
+def _import_minigrid_quietly() -> None:
+    """Registers minigrid's ids where it is installed, so that "did you mean" knows them."""
+    with contextlib.suppress(ImportError):
+        import minigrid  # noqa: F401
 
 
 def _known_ids(registered: list[str]) -> list[str]:
@@ -222,6 +278,11 @@ def make_envs(
         kwargs["max_episode_steps"] = env_cfg.max_episode_steps
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
+    sub_env_wrappers = None
+    if spec.family == "minigrid":
+        from minigrid.wrappers import ImgObsWrapper
+
+        sub_env_wrappers = [ImgObsWrapper]
     if is_mujoco(spec.name):
         _mujoco_log_to_console_only()
     try:
@@ -230,11 +291,12 @@ def make_envs(
             num_envs=env_cfg.num_envs,
             vectorization_mode=env_cfg.vectorization,
             vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP},
+            wrappers=sub_env_wrappers,
             **kwargs,
         )
     except (gym.error.DependencyNotInstalled, ImportError) as exc:
         raise UserError(_missing_dependency(spec.name, exc)) from None
-    return EpisodeStatistics(base), spec
+    return EpisodeStatistics(base, record_success=spec.family == "minigrid"), spec
 
 
 def is_mujoco(env_id: str) -> bool:

@@ -1,4 +1,5 @@
-"""Actor-critic networks: Nature CNN for frames, a small CNN for MinAtar grids, MLPs.
+"""Actor-critic networks: Nature CNN for frames, a small CNN for MinAtar grids, rl-starter-files'
+``ACModel`` for MiniGrid's index grids, MLPs.
 
 Each agent maps float observations in their own units to ``(policy parameters, value)`` with
 ``forward``; ``get_value`` is the critic alone (the POME wrapper's ``value_fn``). The policy
@@ -24,7 +25,8 @@ from pome_cli.learning.distributions import (
 )
 from wrappers.tensor_layout import convolution_input
 
-__all__ = ["ActorCritic", "GaussianActor", "build_agent", "check_spaces", "layer_init"]
+__all__ = ["ActorCritic", "GaussianActor", "build_agent", "check_spaces", "layer_init",
+           "minigrid_embedding_size"]
 
 
 def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Module:
@@ -177,6 +179,49 @@ def _minatar_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
     )
 
 
+def _row_normalised(layer: nn.Linear) -> nn.Linear:
+    """rl-starter-files' ``init_params`` of a linear layer: each row of weights drawn from
+    N(0, 1) and scaled to unit norm, bias 0."""
+    with torch.no_grad():
+        layer.weight.normal_(0.0, 1.0)
+        layer.weight /= layer.weight.pow(2).sum(1, keepdim=True).sqrt()
+        layer.bias.zero_()
+    return layer
+
+
+def minigrid_embedding_size(height: int, width: int) -> int:
+    """The features of :func:`_minigrid_cnn`'s trunk on an ``height × width`` view: 64 on
+    MiniGrid's 7×7 (rl-starter-files' ``((n-1)//2-2)*((m-1)//2-2)*64``)."""
+    return ((height - 1) // 2 - 2) * ((width - 1) // 2 - 2) * 64
+
+
+def _minigrid_cnn(obs_shape: tuple[int, ...], num_actions: int) -> ActorCritic:
+    """rl-starter-files' ``ACModel`` (``model.py``, without memory or text): on the
+    ``(H, W, C)`` index grid as float, Conv(C→16, 2×2), ReLU, MaxPool 2×2, Conv(16→32, 2×2),
+    ReLU, Conv(32→64, 2×2), ReLU, flattened; separate actor and critic heads
+    Linear(·, 64)–Tanh–Linear. Initialised as there: PyTorch's default for the
+    convolutions, :func:`_row_normalised` linear layers."""
+    height, width, channels = obs_shape
+    trunk = nn.Sequential(
+        nn.Conv2d(channels, 16, 2),
+        nn.ReLU(),
+        nn.MaxPool2d(2),
+        nn.Conv2d(16, 32, 2),
+        nn.ReLU(),
+        nn.Conv2d(32, 64, 2),
+        nn.ReLU(),
+        nn.Flatten(),
+    )
+    features = minigrid_embedding_size(height, width)
+
+    def head(out: int) -> nn.Sequential:
+        return nn.Sequential(_row_normalised(nn.Linear(features, 64)), nn.Tanh(),
+                             _row_normalised(nn.Linear(64, out)))
+
+    return ActorCritic(trunk, head(num_actions), head(1), channels_last_input=True,
+                       fp32_start=len(trunk))
+
+
 def _mlp_body(obs_dim: int, out: int, std: float, hidden: int = 64) -> nn.Sequential:
     """64-64 tanh with orthogonal initialisation (√2), the output layer's gain ``std``."""
     return nn.Sequential(
@@ -201,12 +246,15 @@ def _gaussian_mlp(obs_dim: int, action_dim: int) -> ActorCritic:
                        distribution=DIAGONAL_GAUSSIAN)
 
 
-def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
+def check_spaces(
+    observation_space: spaces.Space, action_space: spaces.Space, *, family: str | None = None
+) -> None:
     """Raises ``ValueError`` (one line naming the space) for a pair of single-env spaces no
     agent of :func:`build_agent` takes: observations other than a ``Box`` of 1 or 3
     dimensions (``Tuple``, ``Dict``, ``Discrete``, ...) or frames too small for the CNN,
     actions other than ``Discrete`` (from 0) or a bounded 1-d ``Box`` (with 1-d
-    observations)."""
+    observations); ``family="minigrid"``: observations other than ``(H, W, C)`` grids of at
+    least 5×5."""
     if isinstance(action_space, spaces.Box):
         check_box_actions(observation_space, action_space)
         return
@@ -221,6 +269,13 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(f"the learner supports Box observations only, got {observation_space}")
     shape = observation_space.shape
+    if family == "minigrid":
+        if len(shape) != 3 or min(shape[:2]) < 5:
+            raise ValueError(
+                "the MiniGrid CNN reads observations as (height, width, channels) grids of at "
+                f"least 5x5 (ImgObsWrapper's view), got shape {shape}"
+            )
+        return
     if len(shape) not in (1, 3):
         raise ValueError(
             "the learner supports Box observations of 1 dimension (vectors) or 3 (frames, "
@@ -259,17 +314,24 @@ def check_box_actions(observation_space: spaces.Space, action_space: spaces.Box)
         )
 
 
-def build_agent(observation_space: spaces.Space, action_space: spaces.Space) -> ActorCritic:
+def build_agent(
+    observation_space: spaces.Space, action_space: spaces.Space, *, family: str | None = None
+) -> ActorCritic:
     """The network for a pair of single-env spaces: ``Discrete`` actions (a CNN for frames
     and grids, an MLP for vectors), or 1-d bounded ``Box`` actions with vector observations
-    (a Gaussian MLP); ``ValueError`` for other spaces (:func:`check_spaces`)."""
-    check_spaces(observation_space, action_space)
+    (a Gaussian MLP); ``ValueError`` for other spaces (:func:`check_spaces`). ``family``
+    (an :class:`~pome_cli.envs.factory.EnvSpec`'s): ``"minigrid"`` gives rl-starter-files'
+    ``ACModel`` (MiniGrid's index grids are uint8, as frames are); any other, the network
+    the spaces choose."""
+    check_spaces(observation_space, action_space, family=family)
     assert isinstance(observation_space, spaces.Box)
     if isinstance(action_space, spaces.Box):
         return _gaussian_mlp(observation_space.shape[0], action_space.shape[0])
     assert isinstance(action_space, spaces.Discrete)
     shape = observation_space.shape
     n = int(action_space.n)
+    if family == "minigrid":
+        return _minigrid_cnn(shape, n)
     if len(shape) == 3 and observation_space.dtype == np.uint8:
         return _nature_cnn(shape, n)
     if len(shape) == 3:

@@ -10,8 +10,10 @@ import numpy as np
 
 __all__ = ["EpisodeStats"]
 
-GameSink = Callable[[int, float, int], None]
-"""Called as ``sink(global_step, score, length)`` for each finished game."""
+GameSink = Callable[..., None]
+"""Called as ``sink(global_step, score, length)`` for each finished game, and as
+``sink(global_step, score, length, success)`` where the env reports each game's success
+(``info["episode"]["s"]``: MiniGrid's episodes)."""
 
 
 def _mean_or_nan(values: Sequence[float] | deque[float]) -> float:
@@ -19,9 +21,10 @@ def _mean_or_nan(values: Sequence[float] | deque[float]) -> float:
 
 
 class EpisodeStats:
-    """The raw scores and lengths of the games that end: this iteration's, and the last
-    ``window`` scores over iterations; each game is also handed to the ``sinks`` (the run
-    logger's ``episodes.csv``, an ``on_episode`` callback)."""
+    """The raw scores and lengths of the games that end (and their success, where the env
+    reports it): this iteration's, and the last ``window`` scores over iterations; each game
+    is also handed to the ``sinks`` (the run logger's ``episodes.csv``, an ``on_episode``
+    callback)."""
 
     def __init__(
         self,
@@ -35,23 +38,31 @@ class EpisodeStats:
         """The last ``window`` scores, starting from ``recent`` (a resumed run's games)."""
         self.scores: list[float] = []
         self.lengths: list[int] = []
+        self.successes: list[bool] = []
+        """This iteration's successes, of the games whose env reports them."""
 
     def new_iteration(self) -> None:
-        self.scores, self.lengths = [], []
+        self.scores, self.lengths, self.successes = [], [], []
 
     def record(self, info: dict[str, Any], global_step: int) -> None:
         """Records the games that ended in the step of ``info`` (Gymnasium's episode
         statistics), which brought the run to ``global_step``."""
         if "_episode" not in info:
             return
+        success = info["episode"].get("s")
         for i in np.flatnonzero(info["_episode"]):
             score = float(info["episode"]["r"][i])
             length = int(info["episode"]["l"][i])
+            game: tuple[int, float, int] | tuple[int, float, int, bool] = (
+                global_step, score, length)
+            if success is not None:
+                game = (*game, bool(success[i]))
+                self.successes.append(bool(success[i]))
             self.scores.append(score)
             self.lengths.append(length)
             self.recent.append(score)
             for sink in self.sinks:
-                sink(global_step, score, length)
+                sink(*game)
 
     @property
     def mean_score(self) -> float:

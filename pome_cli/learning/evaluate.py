@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pome_cli.envs.factory import make_envs
+from pome_cli.envs.factory import make_envs, resolve_env
 from pome_cli.envs.normalization import RolloutNormalization
 from pome_cli.learning.agents import ActorCritic, build_agent
 from pome_cli.learning.video import EvalVideo, headless_mujoco_gl
@@ -93,7 +93,8 @@ class SavedPolicy:
     ) -> ActorCritic:
         """The checkpoint's agent for one env's spaces, in eval mode on ``device``;
         :class:`UserError` (one line) where its weights do not fit the spaces' network."""
-        agent = build_agent(observation_space, action_space)
+        family = resolve_env(self.cfg.env.id).family
+        agent = build_agent(observation_space, action_space, family=family)
         try:
             agent.load_state_dict(self.state["agent"])
         except (RuntimeError, KeyError) as exc:
@@ -274,6 +275,4 @@ def _normalized(envs: Any, cfg: Any, state: dict[str, Any], checkpoint: Path) ->
 
 
 def _needs_render(env_id: str) -> bool:
-    from pome_cli.envs.factory import resolve_env
-
-    return resolve_env(env_id).family == "gym"
+    return resolve_env(env_id).family in ("gym", "minigrid")

@@ -100,7 +100,7 @@ class PPOTrainer:
         """Everything over the raw envs; :class:`UserError` first for spaces the agent, the
         normalisation or the wrapper's default model cannot handle."""
         try:
-            check_spaces(self.obs_space, self.action_space)
+            check_spaces(self.obs_space, self.action_space, family=self.spec.family)
         except ValueError as exc:
             raise UserError(f"{self.spec.display}: {exc}") from None
         frames = len(self.obs_space.shape) == 3
@@ -117,7 +117,7 @@ class PPOTrainer:
             # The initial weights come from torch's CPU generator, seeded and then restored.
             with torch.random.fork_rng(devices=[]):
                 torch.default_generator.manual_seed(self.seeds.agent_init_seed)
-                agent = build_agent(self.obs_space, self.action_space)
+                agent = build_agent(self.obs_space, self.action_space, family=self.spec.family)
             self.agent: ActorCritic = agent.to(self.device)
             if cfg.channels_last and frames:
                 self.agent.use_channels_last()
@@ -232,7 +232,7 @@ class PPOTrainer:
         *,
         stop: StopFlag | None = None,
         on_iteration: Callable[[IterationMetrics], None] | None = None,
-        on_episode: Callable[[int, float, int], None] | None = None,
+        on_episode: Callable[..., None] | None = None,
         max_iterations: int | None = None,
         recent_scores: Sequence[float] = (),
     ) -> TrainResult:
@@ -242,7 +242,9 @@ class PPOTrainer:
         from the wrapper, update the agent, log, checkpoint. Writes ``checkpoints/latest.pt``
         every ``checkpoint_every`` iterations and when stopped, and ``checkpoints/final.pt``
         at the end. ``recent_scores``: the scores the recent-score display starts from (a
-        resumed run's last games, from its ``episodes.csv``).
+        resumed run's last games, from its ``episodes.csv``). ``on_episode``: called for each
+        game that ends as ``(global_step, score, length)``, with its ``success`` after them
+        where the env reports it (MiniGrid).
         """
         layout = RunLayout(run_dir)
         buffers = self._new_buffers()

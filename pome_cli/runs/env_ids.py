@@ -14,9 +14,12 @@ so an id that Gymnasium registers for another env (``Blackjack-v1``, its toy-tex
 is never read as an Atari game of a similar name (``tests/runs/test_env_registry.py`` walks
 Gymnasium's whole registry to hold this).
 
-An env's family (:func:`env_family`: ``atari``, ``minatar``, ``mujoco``, ``classic_control``)
-is what a preset's family is checked against; only a Gymnasium id's needs gymnasium, imported
-when it is asked.
+A MiniGrid id (``MiniGrid-DoorKey-5x5-v0``, :func:`is_minigrid`) is a Gymnasium id that
+minigrid registers when it is imported; it stays as given.
+
+An env's family (:func:`env_family`: ``atari``, ``minatar``, ``minigrid``, ``mujoco``,
+``classic_control``) is what a preset's family is checked against; only a Gymnasium id's
+needs gymnasium, imported when it is asked.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ __all__ = [
     "entry_point_family",
     "env_family",
     "is_minatar",
+    "is_minigrid",
     "minatar_id",
     "paper_games",
     "rom_ids",
@@ -60,6 +64,7 @@ ATARI_SPELLINGS = (
 ENV_FAMILIES: dict[str, tuple[str, str]] = {
     "atari": ("an Atari game", "Atari games"),
     "minatar": ("a MinAtar game", "MinAtar games"),
+    "minigrid": ("a MiniGrid env", "MiniGrid envs"),
     "mujoco": ("a MuJoCo env", "MuJoCo envs"),
     "classic_control": ("a classic-control env", "classic-control envs"),
 }
@@ -142,6 +147,16 @@ def is_minatar(name: str) -> bool:
     return name.lower().startswith("minatar/")
 
 
+MINIGRID_PREFIX = "MiniGrid-"
+"""How minigrid's own ids begin (``MiniGrid-DoorKey-5x5-v0``); its ``BabyAI-*`` ids are of the
+family by their entry point (:func:`entry_point_family`) once minigrid is imported."""
+
+
+def is_minigrid(name: str) -> bool:
+    """Whether ``name`` is spelt as a MiniGrid id (``MiniGrid-...``), registered or not."""
+    return name.startswith(MINIGRID_PREFIX)
+
+
 def display_minatar(minatar: str) -> str:
     """The folder name of a MinAtar id (``MinAtar-Breakout`` for ``MinAtar/Breakout-v1``), as
     a sweep's run directories and reports name the game."""
@@ -184,9 +199,10 @@ def canonical_env_id(name: str) -> str:
 
 def entry_point_family(entry_point: object) -> str | None:
     """The family of a Gymnasium registry entry by its ``entry_point`` (``module:Class``, or a
-    callable): ale-py's → ``atari``, MinAtar's → ``minatar``, MuJoCo's (Gymnasium's
-    ``envs.mujoco`` and the stub of its mujoco-py versions) → ``mujoco``, Gymnasium's
-    ``envs.classic_control`` → ``classic_control``; any other → ``None``."""
+    callable): ale-py's → ``atari``, MinAtar's → ``minatar``, minigrid's → ``minigrid``,
+    MuJoCo's (Gymnasium's ``envs.mujoco`` and the stub of its mujoco-py versions) →
+    ``mujoco``, Gymnasium's ``envs.classic_control`` → ``classic_control``; any other →
+    ``None``."""
     if isinstance(entry_point, str):
         where = entry_point
     else:
@@ -197,6 +213,8 @@ def entry_point_family(entry_point: object) -> str | None:
         return "atari"
     if package == "minatar":
         return "minatar"
+    if package == "minigrid":
+        return "minigrid"
     if "mujoco" in where:
         return "mujoco"
     if where.startswith("gymnasium.envs.classic_control"):
@@ -208,11 +226,13 @@ def env_family(name: str) -> str | None:
     """The family of an env name (a key of :data:`ENV_FAMILIES`), or ``None`` for an env of
     none of them (Box2D, toy text, an env registered by a user) and for an unknown name.
 
-    A MinAtar name and an Atari spelling need no gymnasium; any other name is looked up in
-    Gymnasium's registry (:func:`entry_point_family`), gymnasium imported here.
+    A MinAtar name, a MiniGrid id and an Atari spelling need no gymnasium; any other name is
+    looked up in Gymnasium's registry (:func:`entry_point_family`), gymnasium imported here.
     """
     if is_minatar(name):
         return "minatar"
+    if is_minigrid(name):
+        return "minigrid"
     if name in paper_games() or atari_rom_id(name) is not None:
         return "atari"
     import gymnasium as gym

@@ -2,7 +2,8 @@
 
 * ``metrics.csv``: one row per iteration, the columns of
   :class:`~pome_cli.runs.metrics.IterationMetrics` (first ``global_step``, names as in CleanRL).
-* ``episodes.csv``: ``global_step,score,length``, one row per finished game (raw score).
+* ``episodes.csv``: ``global_step,score,length``, one row per finished game (raw score); a
+  run of an env that reports success (MiniGrid) adds ``success`` (1 or 0).
 * ``tensorboard/``: the same metrics as TensorBoard scalars.
 * W&B (``--track``): offline when there are no credentials; it never blocks the run.
 
@@ -31,6 +32,10 @@ from pome_cli.runs.metrics import METRIC_COLUMNS, check_keys
 
 EPISODE_COLUMNS = ("global_step", "score", "length")
 """The columns of ``episodes.csv``, in order."""
+
+SUCCESS_COLUMN = "success"
+"""The column ``episodes.csv`` adds after :data:`EPISODE_COLUMNS` where the env reports each
+game's success (MiniGrid: it terminated with a positive reward), 1 or 0."""
 
 
 def _keep_rows_until(path: Path, columns: tuple[str, ...], last_step: int) -> None:
@@ -62,7 +67,8 @@ def _have_wandb_credentials() -> bool:
         return False
 
 class RunLogger:
-    """Writes the run's metrics and finished games; ``resume_step`` trims rows past it."""
+    """Writes the run's metrics and finished games; ``resume_step`` trims rows past it;
+    ``success_column``: ``episodes.csv`` has the :data:`SUCCESS_COLUMN`."""
 
     def __init__(
         self,
@@ -73,18 +79,21 @@ class RunLogger:
         track: bool = False,
         tensorboard: bool = True,
         resume_step: int | None = None,
+        success_column: bool = False,
     ) -> None:
         self.run_dir = Path(run_dir)
+        self.success_column = success_column
+        episode_columns = EPISODE_COLUMNS + ((SUCCESS_COLUMN,) if success_column else ())
         self.metrics_path = self.run_dir / "metrics.csv"
         self.episodes_path = self.run_dir / "episodes.csv"
         if resume_step is not None:
             _keep_rows_until(self.metrics_path, METRIC_COLUMNS, resume_step)
-            _keep_rows_until(self.episodes_path, EPISODE_COLUMNS, resume_step)
+            _keep_rows_until(self.episodes_path, episode_columns, resume_step)
         self._tb: Any = None
         self._wandb: Any = None
         self._metrics = self._open(self.metrics_path, METRIC_COLUMNS)
         try:
-            self._episodes = self._open(self.episodes_path, EPISODE_COLUMNS)
+            self._episodes = self._open(self.episodes_path, episode_columns)
         except BaseException:
             self._metrics.close()
             raise
@@ -152,8 +161,15 @@ class RunLogger:
                     return None
         return None
 
-    def log_episode(self, global_step: int, score: float, length: int) -> None:
-        self._episodes.write(f"{global_step},{formatting.exact(float(score))},{int(length)}\n")
+    def log_episode(
+        self, global_step: int, score: float, length: int, success: bool | None = None
+    ) -> None:
+        """One finished game's row; ``success`` is written where the file has its column
+        (``nan`` when not given), else ignored."""
+        row = f"{global_step},{formatting.exact(float(score))},{int(length)}"
+        if self.success_column:
+            row += ",nan" if success is None else f",{int(bool(success))}"
+        self._episodes.write(row + "\n")
         if self._tb is not None:
             self._tb.add_scalar("charts/episodic_return", score, global_step)
             self._tb.add_scalar("charts/episodic_length", length, global_step)

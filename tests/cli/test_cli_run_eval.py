@@ -178,6 +178,7 @@ def test_presets_and_envs_listings(pome):
             "minatar-ppo",
             "minatar-pome",
             "minatar-decay",
+            "minigrid-ppo",
             "mujoco-ppo",
             "mujoco-pome",
             "mujoco-decay",
@@ -185,7 +186,8 @@ def test_presets_and_envs_listings(pome):
     )
     proc = pome("envs")
     assert proc.returncode == 0
-    for game in ("Seaquest", "MontezumaRevenge", "UpNDown", "MinAtar/Breakout-v1", "CartPole-v1"):
+    for game in ("Seaquest", "MontezumaRevenge", "UpNDown", "MinAtar/Breakout-v1",
+                 "MiniGrid-DoorKey-5x5-v0", "CartPole-v1"):
         assert f"  {game}\n" in proc.stdout
     listed = [line.strip() for line in proc.stdout.splitlines() if line.startswith("  ")]
     assert set(paper_games()) <= set(listed)

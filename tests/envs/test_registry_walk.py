@@ -1,9 +1,10 @@
 """Every id of Gymnasium's registry either trains or is refused in one line.
 
 The walk runs ``pome run`` in this process (the CLI's own code path, without a subprocess's
-start-up) on each registered id (Gymnasium's own, ale-py's and MinAtar's), with a preset for
-``Discrete`` actions (``cartpole-pome``) and one for ``Box`` actions (``mujoco-pome``), both
-POME presets so that the wrapper's default dynamics model is built too, and
+start-up) on each registered id (Gymnasium's own, ale-py's, MinAtar's and minigrid's), with a
+preset for ``Discrete`` actions (``cartpole-pome``) and one for ``Box`` actions
+(``mujoco-pome``), both POME presets so that the wrapper's default dynamics model is built
+too, and
 ``allow_family_mismatch=true`` so that every pairing reaches the learner. Each run either
 trains one iteration of 8 steps (exit 0: ``metrics.csv``'s one row and ``final.pt``) or is
 refused in one line (exit 2, ``error: ...``, no traceback, no run directory); either way the
@@ -13,9 +14,11 @@ mujoco-py of the v2/v3 MuJoCo ids) is walked too: its refusal names what is miss
 What the default suite walks (about 20 s): every id except the MuJoCo ones (Hopper's v3, v4
 and v5 stand for them: the other MuJoCo ids are the same code path with other sizes) and
 ale-py's 352 (every one is a spelling of an Atari game, one code path: ``ALE/Pong-v5`` stands
-for them), and two of MinAtar's ten. ``-m slow`` walks every MuJoCo and MinAtar id and a
-second Atari spelling. The runs use ``model_fit=inline`` and ``compile=none``: the model fit's
-process and ``torch.compile`` take no part in which spaces the learner takes.
+for them), two of MinAtar's ten and one of minigrid's (``MiniGrid-DoorKey-5x5-v0``: its
+``MiniGrid-*`` and ``BabyAI-*`` ids are one code path, ``ImgObsWrapper``'s 7×7×3 view). ``-m
+slow`` walks every MuJoCo, MinAtar and minigrid id and a second Atari spelling. The runs use
+``model_fit=inline`` and ``compile=none``: the model fit's process and ``torch.compile`` take
+no part in which spaces the learner takes.
 
 Spaces no registered env has (``Dict``, ``Text``, small frames, ``Discrete`` actions that do
 not start at 0, ...) are walked on toy envs of those spaces.
@@ -45,6 +48,10 @@ except ImportError:  # the [minatar] extra: its ids are walked where it is insta
     minatar_gym = None
 if minatar_gym is not None and "MinAtar/Breakout-v1" not in gym.registry:
     minatar_gym.register_envs()
+try:  # the [minigrid] extra: importing it registers its ids, walked where it is installed
+    import minigrid
+except ImportError:
+    minigrid = None
 
 PRESETS = ("cartpole-pome", "mujoco-pome")
 """A preset made for ``Discrete`` actions and one made for ``Box`` actions."""
@@ -57,6 +64,7 @@ TINY = ["--total-timesteps", "8", "allow_family_mismatch=true", "env.num_envs=1"
 ATARI_DEFAULT, ATARI_SLOW = "ALE/Pong-v5", "BreakoutNoFrameskip-v4"
 MUJOCO_DEFAULT = ("Hopper-v3", "Hopper-v4", "Hopper-v5")
 MINATAR_DEFAULT = ("MinAtar/Breakout-v1", "MinAtar/Asterix-v0")
+MINIGRID_DEFAULT = "MiniGrid-DoorKey-5x5-v0"
 
 KNOWN: dict[str, tuple[str, str]] = {
     "CartPole-v1": ("trained", "trained"),
@@ -69,6 +77,9 @@ KNOWN: dict[str, tuple[str, str]] = {
     "phys2d/CartPole-v1": ("No module named 'jax'",) * 2,
     ATARI_DEFAULT: ("trained", "observation normalisation needs 1-d float observations"),
 }
+if minigrid is not None:
+    KNOWN[MINIGRID_DEFAULT] = ("the default dynamics model cannot handle observations of shape "
+                               "(7, 7, 3)", "observation normalisation needs 1-d float")
 """Outcomes the walk must find where it walks these ids (``cartpole-pome``'s, then
 ``mujoco-pome``'s): ``trained``, or a part of the refusal's line."""
 
@@ -86,7 +97,8 @@ def _walked() -> list[Any]:
             continue
         slow = (env_id == ATARI_SLOW
                 or (family == "mujoco" and env_id not in MUJOCO_DEFAULT)
-                or (family == "minatar" and env_id not in MINATAR_DEFAULT))
+                or (family == "minatar" and env_id not in MINATAR_DEFAULT)
+                or (family == "minigrid" and env_id != MINIGRID_DEFAULT))
         params.append(pytest.param(env_id, marks=pytest.mark.slow) if slow else env_id)
     return params
 
@@ -139,6 +151,7 @@ def test_the_walk_takes_every_kind_of_registered_id() -> None:
     families = {entry_point_family(gym.registry[env_id].entry_point) for env_id in walked}
     assert {"atari", "mujoco", "classic_control", None} <= families
     assert minatar_gym is None or "minatar" in families
+    assert minigrid is None or "minigrid" in families
 
 
 # ---------------------------------------------------------------- spaces of toy envs

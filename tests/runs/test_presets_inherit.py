@@ -72,6 +72,7 @@ def test_a_few_key_fields_of_the_paper_presets() -> None:
         "minatar-ppo": ("model_free", 0.1, "constant"),
         "minatar-pome": ("pome", 0.1, "constant"),
         "minatar-decay": ("pome", 0.1, "linear"),
+        "minigrid-ppo": ("model_free", 0.1, "constant"),
         "mujoco-ppo": ("model_free", 0.1, "constant"),
         "mujoco-pome": ("pome", 0.1, "constant"),
         "mujoco-decay": ("pome", 0.1, "linear"),
@@ -81,7 +82,7 @@ def test_a_few_key_fields_of_the_paper_presets() -> None:
 # --------------------------------------------------------------------------- file shapes
 def test_each_preset_is_a_base_plus_its_variant_lines() -> None:
     families = {"atari": "_atari", "minatar": "_minatar", "cartpole": "_cartpole",
-                "mujoco": "_mujoco"}
+                "minigrid": "_minigrid", "mujoco": "_mujoco"}
     assert C.base_names() == sorted(families.values())
     for name in C.preset_names():
         keys = own_keys(name)

@@ -133,7 +133,8 @@ def family_problem(cfg: Config, source: str, shipped: tuple[str, ...]) -> str | 
             f"actions: {listed}; {tail}")
 
 
-_FAMILY_ACTIONS = {"atari": "Discrete", "minatar": "Discrete", "mujoco": "Box"}
+_FAMILY_ACTIONS = {"atari": "Discrete", "minatar": "Discrete", "minigrid": "Discrete",
+                   "mujoco": "Box"}
 """The kind of action space of every env of a family that has one kind (classic control has
 ``Discrete`` and ``Box`` envs)."""
 

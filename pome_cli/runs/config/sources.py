@@ -45,6 +45,7 @@ BASE_PREFIX = "_"
 FAMILY_BASES: dict[str, str] = {
     "_atari": "atari",
     "_minatar": "minatar",
+    "_minigrid": "minigrid",
     "_mujoco": "mujoco",
     "_cartpole": "classic_control",
 }
