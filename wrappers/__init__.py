@@ -14,6 +14,9 @@ Depends on numpy, torch and gymnasium only (:mod:`wrappers.sb3` on Stable-Baseli
 * :mod:`wrappers.models`: the default ``(r̂, T̂)`` models and :func:`build_dynamics_model`.
 * :mod:`wrappers.validation`: the argument checks; :mod:`wrappers.choices`: the named
   choices (importable without torch).
+* :mod:`wrappers.intrinsic`: the reward-level exploration bonuses beside POME (RND, ICM) on
+  one intrinsic-critic plumbing, with their own vector wrappers (``RNDVectorWrapper``,
+  ``ICMVectorWrapper``), stackable with :class:`PomeVectorWrapper`.
 """
 
 from __future__ import annotations
