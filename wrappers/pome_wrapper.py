@@ -5,27 +5,29 @@
 (the POME advantages; see :mod:`wrappers.pome_math` for the equations), then to
 :class:`wrappers.model_trainer.DynamicsModelTrainer` (one update of the dynamics model). The
 results arrive in ``info[info_key]``, so any PPO loop can use them in place of its own GAE.
-
-The module is over 400 lines because of its docstrings (about 170 lines; the class's alone is
-about 135: the wrapper's contract, a runnable example and every argument), which are the API
-reference (``docs/api.md`` renders them); the rest is under 270 lines.
+The recording (``reset``, ``step``, ``continue_from``, the provided values) is the base class
+:class:`wrappers.recording_wrapper.RecordingVectorWrapper`'s, which it shares with the
+intrinsic-bonus wrappers; the model, its settings and the checkpoint are
+:class:`wrappers.wrapper_state.WrapperState`'s.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv
 from torch import nn
 
 from wrappers.choices import DEFERRED_MODEL_FITS, MODEL_OBJECTIVES
 from wrappers.models import default_dynamics_model, observation_scale
 from wrappers.pome_core import TARGETS, ValueFn, batched_values, compute_pome
 from wrappers.pome_data import Rollout
-from wrappers.recorder import FORCED_ACTION_KEY, RolloutRecorder
+from wrappers.recorder import FORCED_ACTION_KEY
+from wrappers.recording_wrapper import RecordingVectorWrapper
 from wrappers.validation import (
     check_bool,
     check_callable,
@@ -38,7 +40,7 @@ from wrappers.wrapper_state import WrapperState
 
 __all__ = ["FORCED_ACTION_KEY", "TARGETS", "PomeVectorWrapper"]
 
-class PomeVectorWrapper(WrapperState, VectorWrapper):
+class PomeVectorWrapper(WrapperState, RecordingVectorWrapper):
     """Adds POME's model-based exploration bonus to the advantages of a vector env's rollouts.
 
     The wrapper watches ``step()`` and records the transitions (a
@@ -95,7 +97,9 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
     ``model_optimizer`` (the trainer's, ``None`` without a trainable model), ``model_epochs``,
     ``model_minibatches``, ``model_loss_coef``, ``model_max_grad_norm`` and ``autocast_dtype``
     (all read from and written to the trainer; these and the checkpoint, :meth:`state_dict`,
-    are the base class :class:`~wrappers.wrapper_state.WrapperState`'s), and ``rollout_step``.
+    are the base class :class:`~wrappers.wrapper_state.WrapperState`'s), and ``rollout_step``
+    (the base class :class:`~wrappers.recording_wrapper.RecordingVectorWrapper`'s, as are
+    :meth:`reset`, :meth:`step` and :meth:`continue_from`).
 
     Example (CartPole, 4 envs, rollouts of 16 steps, a constant critic):
 
@@ -174,6 +178,12 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         TypeError: ``value_fn`` is not callable or ``dynamics_model`` is not a module.
     """
 
+    _disabled_error = (
+        "PomeVectorWrapper needs an env that resets itself: autoreset mode DISABLED is not "
+        "supported, use SAME_STEP (recommended) or NEXT_STEP"
+    )
+    _final_obs_use = "is needed to bootstrap truncations and to train the model"
+
     def __init__(
         self,
         env: VectorEnv,
@@ -224,22 +234,8 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             model_loss_coef=model_loss_coef, model_max_grad_norm=model_max_grad_norm,
             autocast_dtype=autocast_dtype, model_fit=model_fit,
         )
-        self.last_step_wrapper_time_s = 0.0
         self.last_fit_wait_s = 0.0
-
-        mode = env.metadata.get("autoreset_mode", autoreset_mode)
-        if mode is None:
-            raise ValueError(
-                "the env's metadata has no 'autoreset_mode'; pass autoreset_mode=SAME_STEP or "
-                "NEXT_STEP to say how it resets"
-            )
-        mode = AutoresetMode(mode)
-        if mode == AutoresetMode.DISABLED:
-            raise ValueError(
-                "PomeVectorWrapper needs an env that resets itself: autoreset mode DISABLED is "
-                "not supported, use SAME_STEP (recommended) or NEXT_STEP"
-            )
-        self.autoreset_mode = mode
+        self._init_autoreset_mode(env, autoreset_mode)
 
         self._obs_scale = observation_scale(env.single_observation_space)
         if target != "model_free" and dynamics_model is None:
@@ -253,124 +249,15 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         )
         self._allocate()
 
-    # ------------------------------------------------------------------ recording
-    @property
-    def rollout_step(self) -> int:
-        """How many steps of the current rollout have been taken (0 right after one ends)."""
-        return self._recorder.t
-
     def provide_values(self, values: np.ndarray | torch.Tensor) -> None:
         """Hands over ``V(s_t)`` of the current observations, shape ``(num_envs,)``.
 
         Call it before the ``step()`` that acts from these observations. The wrapper then uses
         these numbers instead of evaluating ``value_fn`` on them again.
         """
-        if isinstance(values, torch.Tensor):
-            values = values.detach().to("cpu", torch.float32).numpy()
-        values = np.asarray(values, dtype=np.float32).reshape(-1)
-        if values.shape != (self.num_envs,):
-            raise ValueError(f"expected {self.num_envs} values, got shape {values.shape}")
-        self._provided_values[self._recorder.t] = values
-        self._provided[self._recorder.t] = True
-
-    # ------------------------------------------------------------------------ env API
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        """Resets the envs and starts a new rollout."""
-        obs, info = self.env.reset(seed=seed, options=options)
-        self._check_info(info)
-        self._start(obs)
-        return obs, info
-
-    def continue_from(self, obs: Any) -> None:
-        """Starts a new rollout from the observations ``obs`` instead of a reset: for a
-        learner that restored the wrapped envs' state itself (a resumed run continuing its
-        games in progress). Needs ``SAME_STEP`` autoreset (under ``NEXT_STEP`` the wrapper
-        would not know which envs ended an episode on the last step)."""
-        if self.autoreset_mode != AutoresetMode.SAME_STEP:
-            raise ValueError("continue_from needs a SAME_STEP autoreset env")
-        self._start(obs)
-
-    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        """Steps the envs; on the last step of a rollout, adds ``info[info_key]``.
-
-        Sets :attr:`last_step_wrapper_time_s` to the seconds spent in this call outside the
-        wrapped env's ``step()``.
-        """
-        if not self._started:
-            raise RuntimeError("call reset() before step()")
-        obs, rewards, terminated, truncated, info = self.env.step(actions)
-        env_returned = time.perf_counter()
-        self._check_info(info)
-        terminated = np.asarray(terminated, dtype=bool)
-        truncated = np.asarray(truncated, dtype=bool)
-        dones = terminated | truncated
-        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
-        self._recorder.record(
-            actions, rewards, terminated, truncated, obs,
-            final_obs=None if next_step or not dones.any() else self._final_obs_of(dones, info),
-            valid=~self._prev_done if next_step else True,
-            forced=np.asarray(info.get(FORCED_ACTION_KEY, False), dtype=bool),
-        )
-        self._prev_done[:] = dones
-        result = None
-        if self._recorder.full:
-            info = dict(info)
-            info[self.info_key] = result = self._finish_rollout()
-            info["_" + self.info_key] = np.ones(self.num_envs, dtype=bool)
-            self._recorder.start_next()
-            self._provided[:] = False
-        elapsed = time.perf_counter() - env_returned
-        self.last_step_wrapper_time_s = elapsed
-        if result is not None:
-            result["wrapper_time_s"] = elapsed
-        return obs, rewards, terminated, truncated, info
+        self._provide_values(values)
 
     # ------------------------------------------------------------------------ internals
-    def _allocate(self) -> None:
-        space, action_space = self.env.single_observation_space, self.env.single_action_space
-        n, k = self.num_envs, self.num_steps
-        self._recorder = RolloutRecorder(
-            k, n, space.shape, space.dtype if space.dtype is not None else np.float32,
-            action_space.shape, action_space.dtype if action_space.dtype is not None else np.int64,
-        )
-        self._prev_done = np.zeros(n, dtype=bool)
-        """Per env: whether the last step ended an episode (``NEXT_STEP``: this one resets)."""
-        self._provided_values = np.zeros((k, n), dtype=np.float32)
-        self._provided = np.zeros(k, dtype=bool)
-        self._started = False
-
-    def _start(self, obs: Any) -> None:
-        self._recorder.start(obs)
-        self._started = True
-        self._prev_done[:] = False
-        self._provided[:] = False
-
-    def _check_info(self, info: dict[str, Any]) -> None:
-        if self.info_key in info:
-            raise ValueError(
-                f"info key {self.info_key!r} is already used by the wrapped env; pass another "
-                "info_key"
-            )
-
-    @staticmethod
-    def _final_obs_of(dones: np.ndarray, info: dict[str, Any]) -> dict[int, Any]:
-        """``SAME_STEP``: the true final observation of each env that ended an episode."""
-        if "final_obs" not in info:
-            raise RuntimeError(
-                "a SAME_STEP env ended an episode without info['final_obs']; the true final "
-                "observation is needed to bootstrap truncations and to train the model"
-            )
-        final_obs = info["final_obs"]
-        mask = np.asarray(info.get("_final_obs", dones), dtype=bool)
-        if (dones & ~mask).any():
-            raise RuntimeError(
-                f"envs {np.flatnonzero(dones & ~mask).tolist()} ended an episode but "
-                "info['_final_obs'] does not mark their final observation"
-            )
-        return {int(i): final_obs[i] for i in np.flatnonzero(dones)}
-
     def _values_of(self, obs: torch.Tensor) -> torch.Tensor:
         """``V`` of a batch of observations, in chunks of ``value_batch_size``."""
         return batched_values(self.value_fn, obs, self.value_batch_size, self.device)
@@ -379,23 +266,17 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
         """The recorded rollout on ``device``: ``V`` from the provided rows and one batched
         pass over the rest (``s_k`` included), and one over the truncations' final
         observations."""
-        k, n = self.num_steps, self.num_envs
         dev = self.device
 
         def values(obs: torch.Tensor) -> torch.Tensor:
-            values_all = torch.empty((k + 1, n), device=dev)
-            values_all[:k] = torch.from_numpy(self._provided_values).to(dev)
-            missing = [t for t in range(k) if not self._provided[t]] + [k]
-            rows = torch.tensor(missing, device=dev)
-            values_all[rows] = self._values_of(obs[rows].reshape(-1, *obs.shape[2:])).reshape(-1, n)
-            return values_all
+            return self._recorded_values(self.value_fn, obs)
 
         def final_values(finals: np.ndarray) -> torch.Tensor:
             return self._values_of(torch.from_numpy(finals).to(dev))
 
         return self._recorder.rollout(dev, values=values, final_values=final_values)
 
-    def _finish_rollout(self) -> dict[str, Any]:
+    def _finish_rollout(self, info: Mapping[str, Any]) -> dict[str, Any]:
         """Record → :class:`Rollout` → :func:`compute_pome` → model update → the info dict.
 
         ``model_fit="background"`` or ``"process"``: the previous rollout's fit is joined first
@@ -420,17 +301,17 @@ class PomeVectorWrapper(WrapperState, VectorWrapper):
             clip_bonus=self.clip_bonus,
         )
         if self.model_fit in DEFERRED_MODEL_FITS:
-            info = result.as_info()
-            info["advantage_time_s"] = time.perf_counter() - started
-            self._train_model_in_background(rollout, info)
-            return info
+            out = result.as_info()
+            out["advantage_time_s"] = time.perf_counter() - started
+            self._train_model_in_background(rollout, out)
+            return out
         train_started = time.perf_counter()
         result.model_train_loss = self._train_model(rollout)
         train_time = time.perf_counter() - train_started
         result.model_train_time_s = train_time
-        info = result.as_info()
-        info["advantage_time_s"] = time.perf_counter() - started - train_time
-        return info
+        out = result.as_info()
+        out["advantage_time_s"] = time.perf_counter() - started - train_time
+        return out
 
     def close(self, **kwargs: Any) -> None:
         """Joins the model's fit in flight, stops its thread or process and closes the envs."""

@@ -4,9 +4,11 @@
 rewards, episode ends, the steps that are transitions and the steps an env forced, and the
 true final observations of the episodes that ended), records one vector-env step at a time,
 and turns the record into a :class:`~wrappers.pome_data.Rollout` on a device, with the
-values of the truncated episodes' final observations. :class:`wrappers.PomeVectorWrapper`
-(Gymnasium) and :class:`wrappers.sb3.PomeCallback` (Stable-Baselines3) are each an adapter
-that reads one step of their framework into :meth:`RolloutRecorder.record`.
+values of the truncated episodes' final observations.
+:class:`wrappers.recording_wrapper.RecordingVectorWrapper` (Gymnasium: the base of
+:class:`wrappers.PomeVectorWrapper` and of the intrinsic-bonus wrappers) and
+:class:`wrappers.sb3.PomeCallback` (Stable-Baselines3) are each an adapter that reads one step
+of their framework into :meth:`RolloutRecorder.record`.
 """
 
 from __future__ import annotations

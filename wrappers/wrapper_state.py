@@ -3,8 +3,9 @@
 :class:`WrapperState` is the wrapper's base class that owns the dynamics model, its
 :class:`~wrappers.model_trainer.DynamicsModelTrainer`, the settings a learner may change
 between rollouts (``alpha``, ``model_lr`` and the model's training settings, read from and
-written to the trainer) and their :meth:`~WrapperState.state_dict`. The wrapper itself
-records the rollouts and computes the advantages.
+written to the trainer) and their :meth:`~WrapperState.state_dict`. Its other base,
+:class:`~wrappers.recording_wrapper.RecordingVectorWrapper`, records the rollouts; the wrapper
+itself computes the advantages.
 """
 
 from __future__ import annotations

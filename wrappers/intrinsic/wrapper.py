@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv
 
 from wrappers.intrinsic.bonus_trainer import BonusLoss, BonusTrainer
 from wrappers.intrinsic.core import ValueFn, bonus_batch
@@ -30,7 +30,7 @@ from wrappers.intrinsic.running_stats import DiscountedReturnFilter, RunningMean
 from wrappers.model_trainer import shuffle_generator
 from wrappers.pome_core import batched_values
 from wrappers.pome_data import Rollout
-from wrappers.recorder import FORCED_ACTION_KEY, RolloutRecorder
+from wrappers.recording_wrapper import RecordingVectorWrapper
 from wrappers.validation import (
     check_callable,
     check_int,
@@ -42,7 +42,7 @@ from wrappers.validation import (
 __all__ = ["IntrinsicBonusWrapper"]
 
 
-class IntrinsicBonusWrapper(VectorWrapper):
+class IntrinsicBonusWrapper(RecordingVectorWrapper):
     """Records rollouts and emits a reward-level bonus's results in ``info[info_key]``.
 
     On the ``num_steps``-th ``step()`` after ``reset()`` (and every ``num_steps`` after), the
@@ -67,7 +67,10 @@ class IntrinsicBonusWrapper(VectorWrapper):
     computed on and the critic's ``V_int(s')``); under ``NEXT_STEP`` the step after an episode
     end is the reset, no transition: no bonus, passed over. A step whose
     ``info["forced_action"]`` is ``True`` is no decision of the agent's either. ``DISABLED``
-    autoreset is refused. The intrinsic return runs on through episode ends (non-episodic).
+    autoreset is refused. The intrinsic return runs on through episode ends (non-episodic),
+    and the running statistics carry on through ``reset()``. The recording (``reset``,
+    ``step``, ``continue_from``, ``rollout_step``) is the base class
+    :class:`~wrappers.recording_wrapper.RecordingVectorWrapper`'s.
 
     A base class: a bonus subclasses it, builds its networks and their loss and hands the loss
     to ``_init_trainer``, and defines ``_compute`` (its core function on a rollout) and, where
@@ -107,6 +110,12 @@ class IntrinsicBonusWrapper(VectorWrapper):
             mode is ``DISABLED`` or unknown, or ``extrinsic_key`` has no ``int_value_fn``.
         TypeError: ``int_value_fn`` is not callable, or an integer argument is no ``int``.
     """
+
+    _disabled_error = (
+        "an intrinsic-bonus wrapper needs an env that resets itself: autoreset mode DISABLED "
+        "is not supported, use SAME_STEP or NEXT_STEP"
+    )
+    _final_obs_use = "is what the bonus is computed on"
 
     def __init__(
         self,
@@ -152,23 +161,13 @@ class IntrinsicBonusWrapper(VectorWrapper):
         """Draws the networks' initial weights."""
         self.fit_generator = shuffle_generator(None if seed is None else seed + 1)
         """Shuffles the fit's minibatches (and draws RND's update mask)."""
-        self.autoreset_mode = _autoreset_mode(env, autoreset_mode)
+        self._init_autoreset_mode(env, autoreset_mode)
         self.returns_filter = DiscountedReturnFilter(self.int_gamma, self.num_envs)
         """The per-env discounted sum of the raw bonus."""
         self.returns_rms = RunningMeanStd()
         """The running spread of that sum, which divides the bonus."""
         self.trainer: BonusTrainer
-        self.last_step_wrapper_time_s = 0.0
-        """The seconds the last ``step()`` spent outside the wrapped env's ``step()``."""
-        space, action_space = env.single_observation_space, env.single_action_space
-        self._recorder = RolloutRecorder(
-            self.num_steps, self.num_envs, space.shape,
-            np.float32 if space.dtype is None else space.dtype, action_space.shape,
-            np.int64 if action_space.dtype is None else action_space.dtype)
-        self._prev_done = np.zeros(self.num_envs, dtype=bool)
-        self._provided_values = np.zeros((self.num_steps, self.num_envs), dtype=np.float32)
-        self._provided = np.zeros(self.num_steps, dtype=bool)
-        self._started = False
+        self._allocate()
 
     def _init_trainer(self, loss: BonusLoss) -> None:
         """Moves the loss's networks to :attr:`device` and builds :attr:`trainer` on them."""
@@ -219,70 +218,11 @@ class IntrinsicBonusWrapper(VectorWrapper):
     def lr(self, value: float) -> None:
         self.trainer.lr = value
 
-    @property
-    def rollout_step(self) -> int:
-        """How many steps of the current rollout have been taken (0 right after one ends)."""
-        return self._recorder.t
-
     def provide_intrinsic_values(self, values: np.ndarray | torch.Tensor) -> None:
         """Hands over ``V_int(s_t)`` of the current observations, shape ``(num_envs,)``,
         before the ``step()`` that acts from them; the wrapper then does not evaluate
         ``int_value_fn`` on them (the numbers must be that function's)."""
-        if isinstance(values, torch.Tensor):
-            values = values.detach().to("cpu", torch.float32).numpy()
-        values = np.asarray(values, dtype=np.float32).reshape(-1)
-        if values.shape != (self.num_envs,):
-            raise ValueError(f"expected {self.num_envs} values, got shape {values.shape}")
-        self._provided_values[self._recorder.t] = values
-        self._provided[self._recorder.t] = True
-
-    # ------------------------------------------------------------------ env API
-    def reset(
-        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Any, dict[str, Any]]:
-        """Resets the envs and starts a new rollout (the running statistics carry on)."""
-        obs, info = self.env.reset(seed=seed, options=options)
-        self._check_info(info)
-        self._start(obs)
-        return obs, info
-
-    def continue_from(self, obs: Any) -> None:
-        """Starts a new rollout from ``obs`` instead of a reset (``SAME_STEP`` only), as
-        :meth:`wrappers.PomeVectorWrapper.continue_from` does."""
-        if self.autoreset_mode != AutoresetMode.SAME_STEP:
-            raise ValueError("continue_from needs a SAME_STEP autoreset env")
-        self._start(obs)
-
-    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
-        """Steps the envs; on the last step of a rollout, adds ``info[info_key]``."""
-        if not self._started:
-            raise RuntimeError("call reset() before step()")
-        obs, rewards, terminated, truncated, info = self.env.step(actions)
-        returned = time.perf_counter()
-        self._check_info(info)
-        terminated = np.asarray(terminated, dtype=bool)
-        truncated = np.asarray(truncated, dtype=bool)
-        dones = terminated | truncated
-        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
-        self._recorder.record(
-            actions, rewards, terminated, truncated, obs,
-            final_obs=None if next_step or not dones.any() else _final_obs_of(dones, info),
-            valid=~self._prev_done if next_step else True,
-            forced=np.asarray(info.get(FORCED_ACTION_KEY, False), dtype=bool),
-        )
-        self._prev_done[:] = dones
-        result = None
-        if self._recorder.full:
-            result = self._finish_rollout(info)
-            info = dict(info)
-            info[self.info_key] = result
-            info["_" + self.info_key] = np.ones(self.num_envs, dtype=bool)
-            self._recorder.start_next()
-            self._provided[:] = False
-        self.last_step_wrapper_time_s = time.perf_counter() - returned
-        if result is not None:
-            result["wrapper_time_s"] = self.last_step_wrapper_time_s
-        return obs, rewards, terminated, truncated, info
+        self._provide_values(values)
 
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
@@ -307,39 +247,23 @@ class IntrinsicBonusWrapper(VectorWrapper):
         self._load_extra_state(state)
 
     # ------------------------------------------------------------------ internals
-    def _start(self, obs: Any) -> None:
-        self._recorder.start(obs)
-        self._started = True
-        self._prev_done[:] = False
-        self._provided[:] = False
-
-    def _check_info(self, info: Mapping[str, Any]) -> None:
-        if self.info_key in info:
-            raise ValueError(f"info key {self.info_key!r} is already used by the wrapped env; "
-                             "pass another info_key")
-
     def _intrinsic_values(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """``V_int(s_t)`` and ``V_int(s'_t)`` of the recorded rollout (``None`` without a
         critic): one pass over the observations not provided (``s_k`` included) and one over
         the episodes' final observations."""
         if self.int_value_fn is None:
             return None, None
-        k, n, dev = self.num_steps, self.num_envs, self.device
+        dev = self.device
         recorder = self._recorder
-        obs = torch.from_numpy(recorder.obs).to(dev)
-        values = torch.empty((k + 1, n), device=dev)
-        values[:k] = torch.from_numpy(self._provided_values).to(dev)
-        rows = torch.tensor([t for t in range(k) if not self._provided[t]] + [k], device=dev)
-        values[rows] = batched_values(
-            self.int_value_fn, obs[rows].reshape(-1, *obs.shape[2:]), self.value_batch_size,
-            dev).reshape(-1, n)
+        values = self._recorded_values(
+            self.int_value_fn, torch.from_numpy(recorder.obs).to(dev))
         next_values = values[1:].clone()
         if recorder.final_obs:
             keys = list(recorder.final_obs)
             finals = torch.from_numpy(np.stack([recorder.final_obs[key] for key in keys]))
             next_values[[key[0] for key in keys], [key[1] for key in keys]] = batched_values(
                 self.int_value_fn, finals.to(dev), self.value_batch_size, dev)
-        return values[:k], next_values
+        return values[:self.num_steps], next_values
 
     def _finish_rollout(self, info: Mapping[str, Any]) -> dict[str, Any]:
         """Record → :class:`~wrappers.pome_data.Rollout` → the bonus's result → its fit."""
@@ -376,25 +300,3 @@ class IntrinsicBonusWrapper(VectorWrapper):
                 f"intrinsic ones {tuple(intrinsic.shape)}: give both wrappers the same num_steps")
         return combined_advantages(ext, intrinsic, self.ext_coef, self.int_coef).numpy().copy()
 
-
-def _autoreset_mode(env: VectorEnv, override: AutoresetMode | None) -> AutoresetMode:
-    mode = env.metadata.get("autoreset_mode", override)
-    if mode is None:
-        raise ValueError("the env's metadata has no 'autoreset_mode'; pass "
-                         "autoreset_mode=SAME_STEP or NEXT_STEP to say how it resets")
-    if AutoresetMode(mode) == AutoresetMode.DISABLED:
-        raise ValueError("an intrinsic-bonus wrapper needs an env that resets itself: autoreset "
-                         "mode DISABLED is not supported, use SAME_STEP or NEXT_STEP")
-    return AutoresetMode(mode)
-
-
-def _final_obs_of(dones: np.ndarray, info: Mapping[str, Any]) -> dict[int, Any]:
-    """``SAME_STEP``: the true final observation of each env that ended an episode."""
-    if "final_obs" not in info:
-        raise RuntimeError("a SAME_STEP env ended an episode without info['final_obs']; the "
-                           "true final observation is what the bonus is computed on")
-    mask = np.asarray(info.get("_final_obs", dones), dtype=bool)
-    if (dones & ~mask).any():
-        raise RuntimeError(f"envs {np.flatnonzero(dones & ~mask).tolist()} ended an episode "
-                           "but info['_final_obs'] does not mark their final observation")
-    return {int(i): info["final_obs"][i] for i in np.flatnonzero(dones)}
