@@ -45,6 +45,10 @@ frames under ``VecNormalize(norm_obs=True)``, which SB3 turns into ``float32`` f
 
 Needs ``stable-baselines3`` (``pip install -e ".[sb3]"``); ``import wrappers`` does not.
 
+The reward-level bonuses (RND, ICM) have their own callback,
+:class:`IntrinsicBonusCallback` (:mod:`wrappers.sb3.intrinsic_callback`, with its intrinsic
+critic in :mod:`wrappers.sb3.intrinsic_critic`); it stacks after :class:`PomeCallback`.
+
 The package: :mod:`wrappers.sb3.callback` (:class:`PomeCallback`), :mod:`wrappers.sb3.support`
 (what it supports and how it reads SB3's rollout loop) and :mod:`wrappers.sb3.atari`
 (:func:`make_atari_vec_env`).
@@ -67,5 +71,13 @@ except ImportError as exc:  # pragma: no cover - exercised in a subprocess by th
 
 from wrappers.sb3.atari import make_atari_vec_env  # noqa: E402
 from wrappers.sb3.callback import ALPHA_SCHEDULES, TARGETS, PomeCallback  # noqa: E402
+from wrappers.sb3.intrinsic_callback import BONUSES, IntrinsicBonusCallback  # noqa: E402
 
-__all__ = ["ALPHA_SCHEDULES", "TARGETS", "PomeCallback", "make_atari_vec_env"]
+__all__ = [
+    "ALPHA_SCHEDULES",
+    "BONUSES",
+    "TARGETS",
+    "IntrinsicBonusCallback",
+    "PomeCallback",
+    "make_atari_vec_env",
+]
