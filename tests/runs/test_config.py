@@ -14,7 +14,7 @@ from pome_cli.runs import config as config_mod
 
 def test_every_preset_resolves_and_has_a_description():
     names = C.preset_names()
-    assert len(names) == 12
+    assert len(names) == 13
     for name in names:
         cfg = C.resolve(name)
         assert cfg.description

@@ -2,7 +2,7 @@
 spelling of a game to that game's canonical name, never into another env.
 
 The walk covers the whole registry (Gymnasium's own envs, ale-py's, MinAtar's when it is
-installed) without building an env: for each id, :func:`canonical_env_id` (what a config
+installed, MiniGrid's too) without building an env: for each id, :func:`canonical_env_id` (what a config
 stores), :func:`env_family` (what a preset's family is checked against) and
 :func:`resolve_env` (what is built) must agree with the id's registry entry.
 """
@@ -34,6 +34,10 @@ except ImportError:  # the [minatar] extra: its ids are walked where it is insta
     minatar_gym = None
 if minatar_gym is not None and "MinAtar/Breakout-v1" not in gym.registry:
     minatar_gym.register_envs()
+try:  # the [minigrid] extra: importing it registers its ids
+    import minigrid  # noqa: F401
+except ImportError:
+    pass
 
 
 def registry_family(entry_point: Any) -> str | None:
@@ -44,6 +48,8 @@ def registry_family(entry_point: Any) -> str | None:
         return "atari"
     if where.startswith("minatar"):
         return "minatar"
+    if where.startswith("minigrid"):
+        return "minigrid"
     if where.startswith("gymnasium.envs.mujoco") or "mujoco_py" in where:
         return "mujoco"
     if where.startswith("gymnasium.envs.classic_control"):
@@ -71,7 +77,7 @@ def test_every_registered_id_keeps_its_meaning() -> None:
             if atari_rom_id(env_id) is not None:
                 wrong.append(f"{env_id} ({spec.entry_point}) reads as ROM {atari_rom_id(env_id)}")
             built = resolve_env(canonical)
-            expected = "minatar" if family == "minatar" else "gym"
+            expected = family if family in ("minatar", "minigrid") else "gym"
             if (built.family, built.name) != (expected, env_id):
                 wrong.append(f"{env_id} builds {built.family} {built.name}")
         if env_family(env_id) != family or env_family(canonical) != family:
