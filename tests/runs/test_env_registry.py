@@ -1,14 +1,15 @@
 """Every id in Gymnasium's registry keeps its meaning: an env id changes only from one Atari
 spelling of a game to that game's canonical name, never into another env.
 
-The walk covers the whole registry (Gymnasium's own envs, ale-py's, MinAtar's when it is
-installed, MiniGrid's too) without building an env: for each id, :func:`canonical_env_id` (what a config
-stores), :func:`env_family` (what a preset's family is checked against) and
+The walk covers the whole registry (Gymnasium's own envs, ale-py's, MinAtar's and MiniGrid's
+when they are installed) without building an env: for each id, :func:`canonical_env_id` (what
+a config stores), :func:`env_family` (what a preset's family is checked against) and
 :func:`resolve_env` (what is built) must agree with the id's registry entry.
 """
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 from typing import Any
@@ -34,10 +35,8 @@ except ImportError:  # the [minatar] extra: its ids are walked where it is insta
     minatar_gym = None
 if minatar_gym is not None and "MinAtar/Breakout-v1" not in gym.registry:
     minatar_gym.register_envs()
-try:  # the [minigrid] extra: importing it registers its ids
+with contextlib.suppress(ImportError):  # the [minigrid] extra: importing it registers its ids
     import minigrid  # noqa: F401
-except ImportError:
-    pass
 
 
 def registry_family(entry_point: Any) -> str | None:
