@@ -99,8 +99,8 @@ def test_a_signal_in_the_last_step_checkpoints_an_iteration_boundary(tmp_path: P
     original = wrapper._finish_rollout
     calls = {"n": 0}
 
-    def finish() -> dict[str, Any]:
-        out = original()
+    def finish(info: Any) -> dict[str, Any]:
+        out = original(info)
         calls["n"] += 1
         if calls["n"] == 2:
             stop.signum = 15  # as SIGTERM would, while the model has just been trained
