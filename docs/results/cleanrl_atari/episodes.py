@@ -24,6 +24,8 @@ import re
 from importlib import metadata
 from pathlib import Path
 
+from pome_cli.runs.provenance import cpu_model
+
 GAME = re.compile(
     r"global_step=(\d+), episodic_return=([-\d.eE+]+), episodic_length=(\d+)")
 
@@ -31,16 +33,6 @@ GAME = re.compile(
 def games(log: str) -> list[tuple[int, float, int]]:
     """Each game's (global step, raw score, length in frames), in the log's order."""
     return [(int(s), float(r), int(n)) for s, r, n in GAME.findall(log)]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def provenance(implementation: str, commit: str, started_at: str) -> dict[str, object]:
